@@ -1,0 +1,28 @@
+# One command sets up and runs the demo, one sets up and runs the tests. Both create ./.venv.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.clon-installed
+DEMO    ?= demo
+
+.PHONY: setup test demo clean
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	@# headless rendering needs Mesa EGL; install it only where it is missing and we are root with apt
+	@ldconfig -p 2>/dev/null | grep -q libEGL.so.1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 >/dev/null; } || echo 'warning: libEGL.so.1 missing: install libegl1 libgl1-mesa-dri for template rendering' >&2
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q torch==2.13.0   # pinned first: the CPU build, never a CUDA download
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+demo: setup
+	$(BIN)/python -m clon demo --out $(DEMO)
+
+clean:
+	rm -rf $(VENV) $(DEMO) .pytest_cache

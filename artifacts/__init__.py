@@ -1,0 +1,1 @@
+"""clon.artifacts: torch-free on-disk formats (onboarded object set, bundle, BOP files)."""

@@ -1,0 +1,1 @@
+"""clon.benchmarks: rendered BOP scenes, the BOP AP evaluator, ablations, latency/memory benchmarks."""

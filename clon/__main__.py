@@ -1,0 +1,3 @@
+from clon.cli import main
+
+raise SystemExit(main())

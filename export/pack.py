@@ -1,0 +1,188 @@
+"""Precompute everything the runtime needs from an onboarded set + exported graphs, and write the bundle.
+
+Torch-free on purpose: the template descriptors and prompt embeddings are computed with the *same*
+onnxruntime graphs and the *same* runtime preprocessing the robot side will use, so the stored
+descriptors can never drift from what the runtime computes on proposals.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from clon import __version__
+from clon.artifacts.bundle import write_bundle
+from clon.artifacts.object_set import GENERIC_OBJECT_ID, ObjectSetMemory, load_object_set
+from clon.errors import ClonError
+from clon.runtime import cues
+from clon.runtime.sessions import SessionOptions, make_session
+
+MODEL_POINTS = 2048  # model points per object kept for S_geo (projected-box IoU needs few)
+SAM3_GRAPHS = ("sam3_vision", "sam3_text", "sam3_decoder", "sam3_mask")
+
+
+class PackError(ClonError):
+    """The onboarded set and the exported graphs cannot be packed together."""
+
+
+def is_colour_phrase(phrase: str) -> bool:
+    """The memory's last rule: "[Dominant Color] object" (used by the colour-prompt ablations)."""
+    words = phrase.strip().lower().split()
+    return len(words) == 2 and words[1] == "object"
+
+
+def prompt_table(object_set: ObjectSetMemory) -> list[dict]:
+    """Q = T_gen U (union of L_c), in a fixed order: generic prompts first, then each object's memory."""
+    table = [{"text": t, "obj_id": GENERIC_OBJECT_ID, "rank": -1, "is_colour": False} for t in object_set.generic_prompts]
+    for obj in object_set.objects:
+        for rank, phrase in enumerate(obj.memory.phrases):
+            table.append({"text": phrase, "obj_id": int(obj.info.obj_id), "rank": rank, "is_colour": is_colour_phrase(phrase)})
+    return table
+
+
+def _resample_points(points: np.ndarray, n: int, seed: int) -> np.ndarray:
+    if len(points) == 0:
+        raise PackError("an object has no model points")
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(points), size=n, replace=len(points) < n)
+    return np.asarray(points, np.float32)[np.sort(idx)]
+
+
+def geometry_arrays(object_set: ObjectSetMemory) -> dict[str, np.ndarray]:
+    """Per-object template poses, boxes and model points for S_geo."""
+    objs = object_set.objects
+    n_views = {o.templates.n_views for o in objs}
+    if len(n_views) != 1:
+        raise PackError(f"all objects need the same number of template views, got {sorted(n_views)}")
+    return {
+        "template_R": np.stack([o.templates.R for o in objs]).astype(np.float64),
+        "template_t_mm": np.stack([o.templates.t_mm for o in objs]).astype(np.float64),
+        "model_points_mm": np.stack([_resample_points(o.model_points_mm, MODEL_POINTS, i) for i, o in enumerate(objs)]),
+        "bbox_size_mm": np.stack([np.asarray(o.info.bbox_size_mm, np.float64) for o in objs]),
+        "diameter_mm": np.array([o.info.diameter_mm for o in objs], np.float64),
+    }
+
+
+def _external_data_files(graph: Path) -> list[Path]:
+    import onnx
+
+    model = onnx.load(str(graph), load_external_data=False)
+    locations: set[str] = set()
+    for tensor in model.graph.initializer:
+        for entry in tensor.external_data:
+            if entry.key == "location":
+                locations.add(entry.value)
+    return [graph.parent / loc for loc in sorted(locations)]
+
+
+def template_descriptors(object_set: ObjectSetMemory, extractor, patch_dtype: str) -> dict[str, np.ndarray]:
+    from tqdm import tqdm
+
+    cls, patches, valid = [], [], []
+    for obj in tqdm(object_set.objects, desc="template descriptors", unit="object", leave=False):
+        c, p, v = extractor.describe_templates(obj.templates)
+        cls.append(c)
+        patches.append(p)
+        valid.append(v)
+    return {
+        "template_cls": np.stack(cls).astype(np.float32),
+        "template_patches": np.stack(patches).astype(patch_dtype),
+        "template_patch_valid": np.stack(valid).astype(np.uint8),
+    }
+
+
+def pack_bundle(
+    object_set: str | Path | ObjectSetMemory,
+    graphs: dict[str, Path],
+    out_path: str | Path,
+    model_info: dict,
+    *,
+    tokenizer: Path | None = None,
+    preprocessing: dict | None = None,
+    precision: str = "fp32",
+    parity: dict | None = None,
+    patch_dtype: str = "float16",
+    session_options: SessionOptions | None = None,
+) -> Path:
+    """Pack an onboarded set and graph files (``{"dinov3": path, "sam3_*": path, ...}``) into one bundle.
+
+    ``dinov3`` is required (template descriptors, s_dis). The SAM 3 graphs and the tokenizer are
+    required together or not at all; without them the bundle only works with an injected proposal
+    source (evaluation oracle).
+    """
+    from clon.runtime.descriptors import DescriptorExtractor
+
+    osm = object_set if isinstance(object_set, ObjectSetMemory) else load_object_set(object_set)
+    if not osm.objects:
+        raise PackError("the object set has no objects")
+    graphs = {k: Path(v) for k, v in graphs.items()}
+    if "dinov3" not in graphs:
+        raise PackError("pack_bundle needs a 'dinov3' descriptor graph")
+    sam3 = [g for g in SAM3_GRAPHS if g in graphs]
+    if sam3 and (len(sam3) != len(SAM3_GRAPHS) or tokenizer is None):
+        missing = [g for g in SAM3_GRAPHS if g not in graphs] + ([] if tokenizer else ["tokenizer.json"])
+        raise PackError(f"SAM 3 graphs are incomplete: missing {', '.join(missing)}")
+    options = session_options or SessionOptions()
+    prompts = prompt_table(osm)
+    arrays = geometry_arrays(osm)
+
+    extractor = DescriptorExtractor(make_session(graphs["dinov3"], options))
+    arrays.update(template_descriptors(osm, extractor, patch_dtype))
+    prototypes = arrays["template_cls"].mean(axis=1)  # g'_c = mean of the N_T class tokens
+    s_dis = cues.s_dis(prototypes)
+    weights = cues.cue_weights(s_dis, osm.e_app, osm.g_dis)
+
+    if sam3:
+        from clon.runtime.text import TextEncoder
+
+        encoder = TextEncoder(make_session(graphs["sam3_text"], options), tokenizer)
+        features, mask = encoder.embed([p["text"] for p in prompts])
+        arrays["prompt_features"] = features.astype(np.float32)
+        arrays["prompt_mask"] = mask.astype(np.int64)
+
+    files: dict[str, Path] = {}
+    graph_meta: dict[str, dict] = {}
+    for name, path in graphs.items():
+        if not path.is_file():
+            raise PackError(f"graph {name!r}: file {path} does not exist")
+        member = f"models/{path.name}"
+        files[member] = path
+        extra = []
+        for data in _external_data_files(path):
+            if not data.is_file():
+                raise PackError(f"graph {name!r}: external data file {data} is missing")
+            files[f"models/{data.name}"] = data
+            extra.append(f"models/{data.name}")
+        graph_meta[name] = {"member": member, "external_data": extra}
+    if tokenizer is not None:
+        files["tokenizer/tokenizer.json"] = Path(tokenizer)
+
+    random_weights = any(bool(v.get("random_weights")) for v in model_info.values())
+    manifest = {
+        "clon_version": __version__,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "random_weights": random_weights,
+        "models": model_info,
+        "precision": precision,
+        "graphs": graph_meta,
+        "preprocessing": preprocessing or {},
+        "object_set": {"metadata": osm.metadata, "clon_version": osm.clon_version, "schema": osm.schema},
+        "objects": [
+            {"obj_id": int(o.info.obj_id), "name": o.info.name, "index": i, "e_app": float(o.e_app), "memory_source": o.memory.source}
+            for i, o in enumerate(osm.objects)
+        ],
+        "prompts": prompts,
+        "cues": {
+            "s_dis": float(s_dis),
+            "e_app": float(osm.e_app),
+            "g_dis": float(osm.g_dis),
+            **{k: float(v) for k, v in asdict(weights).items()},
+            "lambda_sem": cues.LAMBDA_SEM,
+            "tau_app": cues.TAU_APP,
+        },
+        "parity": parity or {},
+    }
+    return write_bundle(out_path, manifest, files, arrays)

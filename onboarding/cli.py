@@ -1,0 +1,7 @@
+"""`clon` subcommands of the onboarding stage (placeholder until the stage registers its commands)."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    """Add this stage's subcommands to the top-level parser."""

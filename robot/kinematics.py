@@ -1,0 +1,190 @@
+"""SO-101 forward and inverse kinematics from the so101_new_calib URDF numbers (BRIEF §5).
+
+Joint angles are radians with the URDF's zero (= middle of each calibrated range, LeRobot "degrees"
+mode), all joints revolute about their local z. The IK solves a top-down grasp: the gripper frame at a
+point with its approach axis pointing straight down, wrist roll choosing the jaw yaw. It is a damped
+least-squares solve over the five arm joints inside the joint limits, from several seeds; a target
+that no in-limit pose reaches raises ``UnreachableError`` (a clipped, wrong pose is never returned).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from clon.errors import ClonError
+
+PI = math.pi
+
+
+class UnreachableError(ClonError):
+    """The target is outside the arm's workspace (or needs a joint beyond its limit)."""
+
+
+def _rpy(r: float, p: float, y: float) -> np.ndarray:
+    """URDF rpy (fixed-axis X then Y then Z) -> rotation matrix Rz(y) Ry(p) Rx(r)."""
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _origin(xyz, rpy) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = _rpy(*rpy)
+    t[:3, 3] = xyz
+    return t
+
+
+def _rot_z(q: float) -> np.ndarray:
+    c, s = math.cos(q), math.sin(q)
+    t = np.eye(4)
+    t[0, 0], t[0, 1], t[1, 0], t[1, 1] = c, -s, s, c
+    return t
+
+
+@dataclass(frozen=True)
+class Joint:
+    name: str
+    origin: np.ndarray  # 4x4 parent -> joint frame at q = 0
+    lower: float  # rad
+    upper: float  # rad
+
+
+_D = math.radians
+# so101_new_calib.urdf joint origins (xyz m, rpy rad) and limits (deg), BRIEF §5.
+SO101_JOINTS: tuple[Joint, ...] = (
+    Joint("shoulder_pan", _origin((0.0388353, 0.0, 0.0624), (PI, 0.0, -PI)), _D(-110), _D(110)),
+    Joint("shoulder_lift", _origin((-0.0303992, -0.0182778, -0.0542), (-PI / 2, -PI / 2, 0.0)), _D(-100), _D(100)),
+    Joint("elbow_flex", _origin((-0.11257, -0.028, 0.0), (0.0, 0.0, PI / 2)), _D(-96.8), _D(96.8)),
+    Joint("wrist_flex", _origin((-0.1349, 0.0052, 0.0), (0.0, 0.0, -PI / 2)), _D(-95), _D(95)),
+    Joint("wrist_roll", _origin((0.0, -0.0611, 0.0181), (PI / 2, 0.0486795, PI)), _D(-157.2), _D(162.8)),
+)
+GRIPPER_FRAME = _origin((-0.0079, -0.000218, -0.0981274), (0.0, PI, 0.0))
+GRIPPER_LIMITS_DEG = (-10.0, 100.0)
+JOINT_NAMES = tuple(j.name for j in SO101_JOINTS)
+URDF_LOWER = np.array([j.lower for j in SO101_JOINTS])
+URDF_UPPER = np.array([j.upper for j in SO101_JOINTS])
+# The gripper frame's z axis points out of the jaws (checked against the MJCF's gripperframe site).
+APPROACH_AXIS = 2
+DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def joint_frames(q: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """World (base) transforms of each joint frame (after its rotation) and of the gripper frame."""
+    t = np.eye(4)
+    frames = []
+    for joint, qi in zip(SO101_JOINTS, q):
+        t = t @ joint.origin @ _rot_z(float(qi))
+        frames.append(t)
+    return frames, t @ GRIPPER_FRAME
+
+
+def fk(q) -> np.ndarray:
+    """Forward kinematics: 5 arm joint angles (rad) -> 4x4 pose of the gripper frame in the base frame."""
+    return joint_frames(np.asarray(q, dtype=float))[1]
+
+
+@dataclass(frozen=True)
+class IKResult:
+    q: np.ndarray  # rad, the 5 arm joints
+    position_error: float  # m
+    approach_error: float  # rad between the gripper's approach axis and the requested direction
+
+
+def _residual_and_jacobian(q, target, approach, w_dir, roll_goal, w_roll):
+    frames, tool = joint_frames(q)
+    p = tool[:3, 3]
+    a = tool[:3, APPROACH_AXIS]
+    r = np.concatenate([p - target, w_dir * (a - approach), [w_roll * (q[4] - roll_goal)]])
+    jac = np.zeros((7, 5))
+    for i, f in enumerate(frames):
+        z, o = f[:3, 2], f[:3, 3]
+        jac[:3, i] = np.cross(z, p - o)
+        jac[3:6, i] = w_dir * np.cross(z, a)
+    jac[6, 4] = w_roll
+    return r, jac
+
+
+def solve_ik(
+    target,
+    approach=DOWN,
+    roll: float = 0.0,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+    position_tol: float = 2e-4,
+    approach_tol: float = math.radians(3.0),
+    seeds: np.ndarray | None = None,
+    max_iter: int = 200,
+) -> IKResult:
+    """Joint angles that put the gripper frame at ``target`` (m, base frame) approaching along ``approach``.
+
+    ``roll`` (rad) is a soft preference for wrist_roll (the jaw yaw); position and approach are hard.
+    Limits default to the URDF's; the calibration's narrower limits can be passed in.
+    """
+    target = np.asarray(target, dtype=float).reshape(3)
+    approach = np.asarray(approach, dtype=float).reshape(3)
+    approach = approach / np.linalg.norm(approach)
+    lo = URDF_LOWER if lower is None else np.maximum(URDF_LOWER, lower)
+    hi = URDF_UPPER if upper is None else np.minimum(URDF_UPPER, upper)
+    pan0 = math.atan2(target[1], target[0])
+    if seeds is None:
+        seeds = np.array(
+            [
+                [0.0, 0.0, 0.0, 0.0, roll],
+                [0.0, -0.5, 0.5, 1.0, roll],
+                [0.0, 0.5, -0.5, 1.0, roll],
+                [0.0, 0.8, -1.2, 1.0, roll],
+                [0.0, -0.8, 1.2, 0.5, roll],
+                [0.0, 1.2, -0.3, 0.3, roll],
+            ]
+        )
+    w_dir, w_roll = 0.05, 1e-3
+    best: IKResult | None = None
+    for seed in seeds:
+        q = np.clip(np.array(seed, dtype=float), lo, hi)
+        # Pan seeds from the target's azimuth; the URDF's pan sign is found by trying both.
+        for pan_sign in (1.0, -1.0):
+            q[0] = np.clip(pan_sign * pan0 + seed[0], lo[0], hi[0])
+            qi = q.copy()
+            lam = 1e-3
+            r, jac = _residual_and_jacobian(qi, target, approach, w_dir, roll, w_roll)
+            cost = float(r @ r)
+            for _ in range(max_iter):
+                h = jac.T @ jac
+                step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), -jac.T @ r)
+                cand = np.clip(qi + step, lo, hi)
+                r2, jac2 = _residual_and_jacobian(cand, target, approach, w_dir, roll, w_roll)
+                cost2 = float(r2 @ r2)
+                if cost2 < cost:
+                    qi, r, jac, cost = cand, r2, jac2, cost2
+                    lam = max(lam / 3.0, 1e-9)
+                    if np.linalg.norm(step) < 1e-10:
+                        break
+                else:
+                    lam *= 4.0
+                    if lam > 1e8:
+                        break
+            tool = fk(qi)
+            perr = float(np.linalg.norm(tool[:3, 3] - target))
+            aerr = float(math.acos(np.clip(tool[:3, APPROACH_AXIS] @ approach, -1.0, 1.0)))
+            res = IKResult(qi, perr, aerr)
+            if best is None or (perr + 0.01 * aerr) < (best.position_error + 0.01 * best.approach_error):
+                best = res
+            if perr <= position_tol * 0.05 and aerr <= approach_tol * 0.1:
+                return res
+    assert best is not None
+    if best.position_error > position_tol or best.approach_error > approach_tol:
+        raise UnreachableError(
+            f"target {np.round(target, 4).tolist()} m (base frame) is not reachable top-down within the joint "
+            f"limits: closest in-limit pose misses by {best.position_error * 1000:.1f} mm, approach off by "
+            f"{math.degrees(best.approach_error):.1f} deg (tolerance {position_tol * 1000:.1f} mm, "
+            f"{math.degrees(approach_tol):.1f} deg)"
+        )
+    return best

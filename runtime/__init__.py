@@ -1,0 +1,1 @@
+"""clon.runtime: torch-free detection (onnxruntime, numpy, numba, OpenCV). Never imports torch/transformers."""

@@ -1,0 +1,88 @@
+"""onnxruntime sessions: execution provider, threads and optimisation level chosen in one place."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import onnxruntime as ort
+
+from clon.errors import ClonError
+
+PROVIDER_ALIASES = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+    "trt": "TensorrtExecutionProvider",
+    "coreml": "CoreMLExecutionProvider",
+    "openvino": "OpenVINOExecutionProvider",
+}
+OPT_LEVELS = {
+    "none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+}
+
+
+class ProviderError(ClonError):
+    """A requested execution provider is not part of this onnxruntime build."""
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """How every graph of a bundle is run. ``threads=None`` lets onnxruntime use all cores."""
+
+    providers: tuple[str, ...] = ("cpu",)
+    threads: int | None = None
+    opt_level: str = "all"
+
+    def __post_init__(self) -> None:
+        if self.opt_level not in OPT_LEVELS:
+            raise ClonError(f"graph optimisation level {self.opt_level!r} is not one of {sorted(OPT_LEVELS)}")
+        if self.threads is not None and self.threads < 1:
+            raise ClonError(f"threads must be >= 1, got {self.threads}")
+
+
+def resolve_providers(names) -> list[str]:
+    """Map aliases (cpu, cuda, tensorrt) to onnxruntime names; refuse ones this build lacks.
+
+    CPU is always appended as the fallback for operators another provider does not cover.
+    """
+    if isinstance(names, str):
+        names = [n for n in names.split(",") if n.strip()]
+    available = ort.get_available_providers()
+    resolved: list[str] = []
+    for name in names or ["cpu"]:
+        full = PROVIDER_ALIASES.get(name.strip().lower(), name.strip())
+        if full not in available:
+            hint = " (install onnxruntime-gpu for CUDA/TensorRT)" if full in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else ""
+            raise ProviderError(
+                f"execution provider {name!r} ({full}) is not available in this onnxruntime "
+                f"{ort.__version__}; available: {', '.join(available)}{hint}"
+            )
+        if full not in resolved:
+            resolved.append(full)
+    if "CPUExecutionProvider" not in resolved:
+        resolved.append("CPUExecutionProvider")
+    return resolved
+
+
+def make_session(model: str | os.PathLike | bytes, options: SessionOptions | None = None) -> ort.InferenceSession:
+    """Create an InferenceSession from a path (external data beside it) or serialized bytes."""
+    options = options or SessionOptions()
+    so = ort.SessionOptions()
+    so.graph_optimization_level = OPT_LEVELS[options.opt_level]
+    if options.threads:
+        so.intra_op_num_threads = options.threads
+        so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    src = model if isinstance(model, bytes) else str(Path(model))
+    try:
+        return ort.InferenceSession(src, sess_options=so, providers=resolve_providers(options.providers))
+    except ProviderError:
+        raise
+    except Exception as exc:  # onnxruntime raises its own exception types with the reason inside
+        where = "in-memory model" if isinstance(model, bytes) else str(model)
+        raise ClonError(f"onnxruntime could not load {where}: {exc}") from exc

@@ -1,0 +1,125 @@
+"""BOP dataset reader and results I/O (clon.artifacts.bop)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from clon.artifacts import bop
+from clon.errors import ClonError
+
+
+def _rec(**kw):
+    r = {"scene_id": 1, "image_id": 0, "category_id": 3, "score": 0.9, "bbox": [1.0, 2.0, 3.0, 4.0], "time": 0.5}
+    r.update(kw)
+    return r
+
+
+def _tiny_dataset(root):
+    """One scene, one 8x6 image with one GT instance, written by hand in the official layout."""
+    sd = root / "test" / "000001"
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
+        (sd / sub).mkdir(parents=True)
+    rgb = np.zeros((6, 8, 3), np.uint8)
+    rgb[..., 0] = 200  # red in RGB
+    cv2.imwrite(str(sd / "rgb" / "000000.png"), rgb[:, :, ::-1])
+    cv2.imwrite(str(sd / "depth" / "000000.png"), np.full((6, 8), 1000, np.uint16))
+    m = np.zeros((6, 8), np.uint8)
+    m[1:4, 2:5] = 255
+    cv2.imwrite(str(sd / "mask" / "000000_000000.png"), m)
+    cv2.imwrite(str(sd / "mask_visib" / "000000_000000.png"), m)
+    K = [500.0, 0, 4, 0, 500.0, 3, 0, 0, 1]
+    (sd / "scene_camera.json").write_text(json.dumps({"0": {"cam_K": K, "depth_scale": 0.1}}))
+    (sd / "scene_gt.json").write_text(
+        json.dumps({"0": [{"obj_id": 2, "cam_R_m2c": list(np.eye(3).ravel()), "cam_t_m2c": [0, 0, 100]}]})
+    )
+    info = {"bbox_obj": [2, 1, 3, 3], "bbox_visib": [2, 1, 3, 3], "px_count_all": 9, "px_count_valid": 9,
+            "px_count_visib": 9, "visib_fract": 1.0}
+    (sd / "scene_gt_info.json").write_text(json.dumps({"0": [info]}))
+    (root / "test_targets_bop19.json").write_text(json.dumps([{"scene_id": 1, "im_id": 0, "obj_id": 2, "inst_count": 1}]))
+    (root / "test_targets_bop24.json").write_text(json.dumps([{"scene_id": 1, "im_id": 0}]))
+    (root / "models").mkdir()
+    (root / "models" / "models_info.json").write_text(json.dumps({"2": {"diameter": 10.0}}))
+    return root
+
+
+def test_reader_loads_official_layout(tmp_path):
+    ds = bop.BopDataset(_tiny_dataset(tmp_path / "toy"))
+    assert ds.scene_ids() == [1]
+    assert ds.image_ids(1) == [0]
+    cam = ds.cam(1, 0)
+    assert cam.K[0, 0] == 500.0 and cam.depth_scale == 0.1
+    (g,) = ds.gt(1, 0)
+    assert g.obj_id == 2 and g.t_mm[2] == 100 and g.bbox_obj == [2, 1, 3, 3] and g.visib_fract == 1.0
+    np.testing.assert_allclose(ds.load_depth_mm(1, 0), 100.0)  # 1000 * 0.1 mm
+    rgb = ds.load_rgb(1, 0)
+    assert rgb.shape == (6, 8, 3) and rgb[0, 0, 0] == 200 and rgb[0, 0, 2] == 0  # RGB order, not BGR
+    assert ds.load_mask(1, 0, 0).sum() == 9
+    assert ds.target_images("bop19") == [(1, 0)] == ds.target_images("bop24")
+    assert ds.targets("bop19")[0].obj_id == 2 and ds.targets("bop24")[0].obj_id is None
+    assert ds.models_info()[2]["diameter"] == 10.0
+
+
+def test_reader_names_file_and_field(tmp_path):
+    root = _tiny_dataset(tmp_path / "toy")
+    p = root / "test" / "000001" / "scene_gt.json"
+    p.write_text(json.dumps({"0": [{"obj_id": 2, "cam_t_m2c": [0, 0, 1]}]}))
+    with pytest.raises(bop.BopFormatError, match=r"scene_gt\.json: image 0 gt 0: missing field 'cam_R_m2c'"):
+        bop.BopDataset(root).gt(1, 0)
+    info = root / "test" / "000001" / "scene_gt_info.json"
+    p.write_text(json.dumps({"0": [{"obj_id": 2, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 1]}]}))
+    info.write_text(json.dumps({"0": [{"bbox_obj": [0, 0, 1], "bbox_visib": [0, 0, 1, 1], "visib_fract": 1}]}))
+    with pytest.raises(bop.BopFormatError, match=r"scene_gt_info\.json: image 0 gt 0: bbox_obj: expected 4"):
+        bop.BopDataset(root).gt(1, 0)
+    (root / "test" / "000001" / "scene_camera.json").write_text("{not json")
+    with pytest.raises(bop.BopFormatError, match=r"scene_camera\.json: not valid JSON"):
+        bop.BopDataset(root).cam(1, 0)
+    (root / "test_targets_bop19.json").unlink()
+    with pytest.raises(bop.BopFormatError, match=r"test_targets_bop19\.json: file not found"):
+        bop.BopDataset(root).targets("bop19")
+    assert issubclass(bop.BopFormatError, ClonError)
+
+
+@pytest.mark.parametrize(
+    "bad, msg",
+    [
+        (_rec(scene_id=1.0), "'scene_id' must be an int"),
+        (_rec(image_id="0"), "'image_id' must be an int"),
+        (_rec(category_id=True), "'category_id' must be an int"),
+        (_rec(score=1), "'score' must be a finite float"),
+        (_rec(score=float("nan")), "'score' must be a finite float"),
+        (_rec(bbox=[1, 2, 3]), "'bbox' must be a list of 4"),
+        (_rec(segmentation=[[1, 2, 3, 4]]), "'segmentation' must be RLE"),
+        ({k: v for k, v in _rec().items() if k != "time"}, "missing field 'time'"),
+    ],
+)
+def test_validate_results_rejects_with_offending_entry(bad, msg):
+    with pytest.raises(bop.BopResultsError, match="results entry 1: " + msg.replace("[", r"\[")):
+        bop.validate_results([_rec(), bad])
+
+
+def test_validate_results_one_time_per_image():
+    bop.validate_results([_rec(time=0.5), _rec(time=0.5004), _rec(image_id=1, time=2.0)])
+    with pytest.raises(bop.BopResultsError, match="entry 1: 'time' 0.7 differs from 0.5 of entry 0 for scene 1 image 0"):
+        bop.validate_results([_rec(time=0.5), _rec(time=0.7)])
+
+
+def test_write_read_results_roundtrip_with_rle(tmp_path):
+    m = np.zeros((6, 8), bool)
+    m[2:5, 1:3] = True
+    rle = bop.mask_to_rle(m)
+    recs = [_rec(segmentation=rle), _rec(image_id=4, score=0.25, time=1.5)]
+    path = bop.write_results(tmp_path / bop.results_filename("clon", "toy"), recs)
+    assert path.name == "clon_toy-test.json"
+    back = bop.read_results(path, validate=True)
+    assert back == recs
+    np.testing.assert_array_equal(bop.rle_to_mask(back[0]["segmentation"]), m)
+    assert [p.name for p in tmp_path.iterdir()] == ["clon_toy-test.json"]  # no temp file left behind
+    with pytest.raises(bop.BopResultsError, match="results entry 0: 'score'"):
+        bop.write_results(tmp_path / "x.json", [_rec(score=np.float32(0.5))])
+    assert not (tmp_path / "x.json").exists()
+    with pytest.raises(bop.BopResultsError, match="'_' or '-'"):
+        bop.results_filename("my_method", "toy")
