@@ -7,21 +7,36 @@ convention (x right, y down, z forward), ``R, t`` map model coordinates to camer
 On-disk layout (``manifest.json`` is written last, so a folder without it is not a finished set)::
 
     OBJECT_SET/
-      manifest.json                 schema, clon version, metadata tag, generic prompts, objects, e_app, g_dis
+      manifest.json                 format "clon-object-set", schema, clon_version, metadata tag,
+                                    generic_prompts, e_app, g_dis, n_templates, objects [{obj_id, name,
+                                    dir, e_app, phrases, memory_source}], onboarding settings
       obj_000001/
-        templates.safetensors       rgb u8 [V,H,W,3], depth_mm f32 [V,H,W], mask u8 [V,H,W],
-                                    R f64 [V,3,3], t_mm f64 [V,3], K f64 [3,3]
+        templates.safetensors       rgb u8 [V,H,W,3], depth_mm f32 [V,H,W] (0 = background),
+                                    mask u8 [V,H,W] (read back as bool), R f64 [V,3,3], t_mm f64 [V,3],
+                                    K f64 [3,3]  (V = 42, 640 x 480, LINEMOD K by default)
         model_points.safetensors    points_mm f32 [N,3] (surface samples, model frame)
         memory.json                 LinguisticMemory (phrases + provenance + raw VLM answer)
-        object.json                 ObjectInfo + e_app of this object; written last = object complete
-        views/                      PNG previews for people (not read back)
+        object.json                 ObjectInfo + e_app of this object + fingerprint of its inputs and
+                                    settings; written last = object complete
+        views/                      PNG previews for people (not read back): templates.png contact
+                                    sheet, memory_view_XX.png = the views shown to the VLM
+
+Atomicity: an object is built in a hidden ``.obj_XXXXXX.tmp-<pid>`` folder and renamed into place,
+so an ``obj_XXXXXX`` folder is either complete or absent; a re-run removes the manifest first,
+reuses objects whose fingerprint matches, deletes hidden leftovers and writes the manifest last.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
+
+from clon.errors import ClonError
 
 OBJECT_SET_SCHEMA = 1
 N_TEMPLATES = 42
@@ -95,3 +110,233 @@ class ObjectSetMemory:
     generic_prompts: tuple[str, ...] = GENERIC_PROMPTS
     clon_version: str = ""
     schema: int = OBJECT_SET_SCHEMA
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading and writing (torch-free: numpy, safetensors, json, cv2)
+
+
+MANIFEST = "manifest.json"
+OBJECT_JSON = "object.json"
+TEMPLATES_FILE = "templates.safetensors"
+POINTS_FILE = "model_points.safetensors"
+MEMORY_FILE = "memory.json"
+VIEWS_DIR = "views"
+_TMP_TAG = ".tmp-"
+
+
+class ObjectSetError(ClonError):
+    """An onboarded object set folder is missing, unfinished or inconsistent."""
+
+
+def object_dir_name(obj_id: int) -> str:
+    return f"obj_{int(obj_id):06d}"
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}{_TMP_TAG}{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _info_to_json(info: ObjectInfo) -> dict:
+    return {"obj_id": int(info.obj_id), "name": info.name, "diameter_mm": float(info.diameter_mm),
+            "bbox_min_mm": [float(x) for x in info.bbox_min_mm], "bbox_size_mm": [float(x) for x in info.bbox_size_mm]}
+
+
+def _info_from_json(d: dict, where: Path) -> ObjectInfo:
+    try:
+        return ObjectInfo(int(d["obj_id"]), str(d["name"]), float(d["diameter_mm"]),
+                          np.asarray(d["bbox_min_mm"], np.float64), np.asarray(d["bbox_size_mm"], np.float64))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ObjectSetError(f"{where}: malformed object info ({exc!r}); expected obj_id, name, diameter_mm, "
+                             "bbox_min_mm, bbox_size_mm") from exc
+
+
+def _contact_sheet(rgb: np.ndarray, cols: int = 7, thumb_w: int = 160) -> np.ndarray:
+    import cv2
+
+    V, H, W, _ = rgb.shape
+    th = max(1, round(H * thumb_w / W))
+    rows = -(-V // cols)
+    sheet = np.zeros((rows * th, cols * thumb_w, 3), np.uint8)
+    for v in range(V):
+        r, c = divmod(v, cols)
+        sheet[r * th:(r + 1) * th, c * thumb_w:(c + 1) * thumb_w] = cv2.resize(rgb[v], (thumb_w, th), interpolation=cv2.INTER_AREA)
+    return sheet
+
+
+def save_object(set_dir: str | Path, obj: OnboardedObject, fingerprint: str = "", previews: bool = True,
+                extra: dict | None = None) -> Path:
+    """Write one onboarded object as ``set_dir/obj_XXXXXX/`` atomically.
+
+    Everything is written into a hidden temporary folder that is renamed into place at the end, and
+    ``object.json`` is its last file: an ``obj_XXXXXX`` folder either is complete or does not exist.
+    ``fingerprint`` identifies the inputs/settings it was made from (see :func:`finished_object`).
+    """
+    from safetensors.numpy import save_file
+
+    set_dir = Path(set_dir)
+    set_dir.mkdir(parents=True, exist_ok=True)
+    name = object_dir_name(obj.info.obj_id)
+    final = set_dir / name
+    tmp = set_dir / f".{name}{_TMP_TAG}{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    t = obj.templates
+    save_file({
+        "rgb": np.ascontiguousarray(t.rgb, np.uint8),
+        "depth_mm": np.ascontiguousarray(t.depth_mm, np.float32),
+        "mask": np.ascontiguousarray(t.mask, np.uint8),
+        "R": np.ascontiguousarray(t.R, np.float64),
+        "t_mm": np.ascontiguousarray(t.t_mm, np.float64),
+        "K": np.ascontiguousarray(t.K, np.float64),
+    }, str(tmp / TEMPLATES_FILE))
+    save_file({"points_mm": np.ascontiguousarray(obj.model_points_mm, np.float32)}, str(tmp / POINTS_FILE))
+    (tmp / MEMORY_FILE).write_text(json.dumps(asdict(obj.memory), indent=2, ensure_ascii=False))
+    if previews:
+        import cv2
+
+        (tmp / VIEWS_DIR).mkdir()
+        cv2.imwrite(str(tmp / VIEWS_DIR / "templates.png"), _contact_sheet(t.rgb)[..., ::-1])
+        for v in obj.memory.view_ids:
+            cv2.imwrite(str(tmp / VIEWS_DIR / f"memory_view_{v:02d}.png"), t.rgb[v][..., ::-1])
+    record = {**_info_to_json(obj.info), "e_app": float(obj.e_app), "n_views": t.n_views,
+              "image_size": [int(t.rgb.shape[2]), int(t.rgb.shape[1])], "fingerprint": fingerprint,
+              "schema": OBJECT_SET_SCHEMA, **(extra or {})}
+    (tmp / OBJECT_JSON).write_text(json.dumps(record, indent=2, ensure_ascii=False))
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def read_object_record(set_dir: str | Path, obj_id: int) -> dict | None:
+    """The ``object.json`` of a finished object, or None if the object is not (completely) there."""
+    d = Path(set_dir) / object_dir_name(obj_id)
+    try:
+        record = json.loads((d / OBJECT_JSON).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if not all((d / f).is_file() for f in (TEMPLATES_FILE, POINTS_FILE, MEMORY_FILE)):
+        return None
+    return record
+
+
+def finished_object(set_dir: str | Path, obj_id: int, fingerprint: str) -> bool:
+    """True if ``obj_XXXXXX`` is complete and was made from the same inputs/settings (reusable)."""
+    record = read_object_record(set_dir, obj_id)
+    return record is not None and record.get("fingerprint") == fingerprint and record.get("schema") == OBJECT_SET_SCHEMA
+
+
+def remove_partial(set_dir: str | Path) -> list[Path]:
+    """Delete leftovers of interrupted writes (hidden ``.*.tmp-*`` files/folders); returns them."""
+    removed = []
+    set_dir = Path(set_dir)
+    if not set_dir.is_dir():
+        return removed
+    for p in set_dir.iterdir():
+        if p.name.startswith(".") and _TMP_TAG in p.name:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+            removed.append(p)
+    return removed
+
+
+def invalidate_manifest(set_dir: str | Path) -> None:
+    """Remove ``manifest.json`` before changing a set, so it never looks finished mid-run."""
+    p = Path(set_dir) / MANIFEST
+    if p.exists():
+        p.unlink()
+
+
+def write_manifest(set_dir: str | Path, memory: ObjectSetMemory, extra: dict | None = None) -> Path:
+    """Write ``manifest.json`` (last step of onboarding: its presence marks a finished set)."""
+    set_dir = Path(set_dir)
+    for o in memory.objects:
+        if read_object_record(set_dir, o.info.obj_id) is None:
+            raise ObjectSetError(f"{set_dir}: object {o.info.obj_id} ({o.info.name}) is not completely written; "
+                                 "cannot write the manifest")
+    manifest = {
+        "format": "clon-object-set",
+        "schema": int(memory.schema),
+        "clon_version": memory.clon_version,
+        "metadata": memory.metadata,
+        "generic_prompts": list(memory.generic_prompts),
+        "e_app": float(memory.e_app),
+        "g_dis": float(memory.g_dis),
+        "n_templates": N_TEMPLATES,
+        "objects": [{"obj_id": int(o.info.obj_id), "name": o.info.name, "dir": object_dir_name(o.info.obj_id),
+                     "e_app": float(o.e_app), "phrases": list(o.memory.phrases), "memory_source": o.memory.source}
+                    for o in memory.objects],
+        **(extra or {}),
+    }
+    path = set_dir / MANIFEST
+    _atomic_write_text(path, json.dumps(manifest, indent=2, ensure_ascii=False))
+    return path
+
+
+def read_manifest(set_dir: str | Path) -> dict:
+    set_dir = Path(set_dir)
+    if not set_dir.is_dir():
+        raise ObjectSetError(f"object set folder not found: {set_dir}")
+    path = set_dir / MANIFEST
+    if not path.is_file():
+        raise ObjectSetError(f"{set_dir} is not a finished object set: {MANIFEST} is missing "
+                             "(onboarding was interrupted or never run; re-run `clon onboard ... --out` on it)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ObjectSetError(f"{path}: not valid JSON ({exc})") from exc
+    if manifest.get("format") != "clon-object-set":
+        raise ObjectSetError(f"{path}: format is {manifest.get('format')!r}, expected 'clon-object-set'")
+    if manifest.get("schema") != OBJECT_SET_SCHEMA:
+        raise ObjectSetError(f"{path}: schema {manifest.get('schema')} is not supported (this clon reads schema "
+                             f"{OBJECT_SET_SCHEMA}); re-run `clon onboard`")
+    return manifest
+
+
+def load_object(set_dir: str | Path, obj_id: int) -> OnboardedObject:
+    """Read one ``obj_XXXXXX`` folder back (mask as bool)."""
+    from safetensors.numpy import load_file
+
+    d = Path(set_dir) / object_dir_name(obj_id)
+    record = read_object_record(set_dir, obj_id)
+    if record is None:
+        raise ObjectSetError(f"{d}: object {obj_id} is missing or incomplete (need {OBJECT_JSON}, {TEMPLATES_FILE}, "
+                             f"{POINTS_FILE}, {MEMORY_FILE})")
+    try:
+        tt = load_file(str(d / TEMPLATES_FILE))
+        pts = load_file(str(d / POINTS_FILE))["points_mm"]
+        mem = json.loads((d / MEMORY_FILE).read_text())
+    except Exception as exc:  # safetensors raises its own error types for truncated files
+        raise ObjectSetError(f"{d}: could not read object {obj_id}: {exc}") from exc
+    missing = {"rgb", "depth_mm", "mask", "R", "t_mm", "K"} - set(tt)
+    if missing:
+        raise ObjectSetError(f"{d / TEMPLATES_FILE}: missing tensors {sorted(missing)}")
+    V = tt["rgb"].shape[0]
+    shapes_ok = (tt["rgb"].ndim == 4 and tt["depth_mm"].shape == tt["rgb"].shape[:3] and tt["mask"].shape == tt["rgb"].shape[:3]
+                 and tt["R"].shape == (V, 3, 3) and tt["t_mm"].shape == (V, 3) and tt["K"].shape == (3, 3))
+    if not shapes_ok:
+        raise ObjectSetError(f"{d / TEMPLATES_FILE}: inconsistent shapes "
+                             f"{ {k: tuple(v.shape) for k, v in tt.items()} }; expected rgb [V,H,W,3], depth/mask [V,H,W], "
+                             "R [V,3,3], t_mm [V,3], K [3,3]")
+    templates = Templates(rgb=tt["rgb"], depth_mm=tt["depth_mm"], mask=tt["mask"].astype(bool), R=tt["R"], t_mm=tt["t_mm"], K=tt["K"])
+    try:
+        memory = LinguisticMemory(**mem)
+    except TypeError as exc:
+        raise ObjectSetError(f"{d / MEMORY_FILE}: malformed linguistic memory ({exc})") from exc
+    return OnboardedObject(info=_info_from_json(record, d / OBJECT_JSON), templates=templates, memory=memory,
+                           model_points_mm=pts, e_app=float(record.get("e_app", float("nan"))))
+
+
+def load_object_set(path: str | Path) -> ObjectSetMemory:
+    """Read a finished onboarded object set (``clon onboard --out``) into an :class:`ObjectSetMemory`."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    objects = [load_object(path, int(o["obj_id"])) for o in manifest.get("objects", [])]
+    if not objects:
+        raise ObjectSetError(f"{path / MANIFEST}: lists no objects")
+    return ObjectSetMemory(objects=objects, e_app=float(manifest["e_app"]), g_dis=float(manifest["g_dis"]),
+                           metadata=manifest.get("metadata"), generic_prompts=tuple(manifest.get("generic_prompts", GENERIC_PROMPTS)),
+                           clon_version=str(manifest.get("clon_version", "")), schema=int(manifest["schema"]))

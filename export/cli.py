@@ -1,7 +1,73 @@
-"""`clon` subcommands of the export stage (placeholder until the stage registers its commands)."""
+"""``clon export`` (offline, torch) and ``clon bundle inspect`` (torch-free)."""
 
 from __future__ import annotations
 
+import argparse
+
 
 def register(sub) -> None:
-    """Add this stage's subcommands to the top-level parser."""
+    p = sub.add_parser(
+        "export",
+        help="export SAM 3 + DINOv3 to ONNX and pack an onboarded object set into one bundle file",
+        description=(
+            "Load SAM 3 and DINOv3 (hub id or local directory via from_pretrained, or random weights of the "
+            "real architectures), export their graphs to ONNX, check onnxruntime against transformers, "
+            "precompute prompt embeddings, template descriptors and cue weights, and write ONE bundle."
+        ),
+    )
+    p.add_argument("object_set", help="onboarded object set folder (written by `clon onboard`)")
+    p.add_argument("--sam3", metavar="ID|DIR", help="SAM 3 checkpoint: hub id or local directory")
+    p.add_argument("--dinov3", metavar="ID|DIR", help="DINOv3 ViT checkpoint: hub id or local directory (paper: ViT-L/16)")
+    rnd = p.add_mutually_exclusive_group()
+    rnd.add_argument("--random-tiny", action="store_true", help="tiny random-weight models (tests, demo): detections mean nothing")
+    rnd.add_argument("--random-full", action="store_true", help="full-size random-weight models (latency/memory benchmarks only)")
+    p.add_argument("--out", required=True, help="bundle file to write (e.g. objects.clon)")
+    p.add_argument("--precision", choices=("fp32", "fp16", "int8"), default="fp32", help="graph precision (int8: dynamic quantisation for CPU)")
+    p.add_argument("--parity-tolerance", type=float, default=1e-4, help="max ORT-vs-torch error relative to each output's range (fp32)")
+    p.add_argument("--skip-parity", action="store_true", help="do not run the parity check (not recommended)")
+    p.add_argument("--workdir", help="where to keep the exported graphs (default: a temporary folder)")
+    p.add_argument("--seed", type=int, default=0, help="seed for random weights")
+    p.set_defaults(func=_export)
+
+    b = sub.add_parser("bundle", help="inspect a bundle file", description="Work with bundle files (torch-free).")
+    bsub = b.add_subparsers(dest="bundle_command", metavar="ACTION", required=True)
+    i = bsub.add_parser("inspect", help="print the manifest summary of a bundle")
+    i.add_argument("bundle", help="bundle file")
+    i.add_argument("--verify", action="store_true", help="verify the sha256 of every member now")
+    i.add_argument("--json", action="store_true", help="print the raw manifest as JSON")
+    i.set_defaults(func=_inspect)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from clon.export.exporter import ExportOptions, export_bundle
+
+    random = "tiny" if args.random_tiny else "full" if args.random_full else None
+    opts = ExportOptions(
+        sam3=args.sam3,
+        dinov3=args.dinov3,
+        random=random,
+        precision=args.precision,
+        parity_tolerance=None if args.skip_parity else args.parity_tolerance,
+        workdir=args.workdir,
+        seed=args.seed,
+    )
+    path = export_bundle(args.object_set, args.out, opts)
+    print(f"wrote {path}")
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    import json
+
+    from clon.artifacts.bundle import read_bundle, summary
+
+    bundle = read_bundle(args.bundle)
+    if args.verify:
+        bundle.verify_all()
+    if args.json:
+        print(json.dumps(bundle.manifest, indent=1, sort_keys=True))
+    else:
+        print(summary(bundle))
+        if args.verify:
+            print("  all member checksums verified")
+    return 0

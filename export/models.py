@@ -65,6 +65,7 @@ def sam3_config(kind: str):
         text_config=dict(
             model_type="clip_text_model", vocab_size=vocab, hidden_size=64, intermediate_size=128, projection_dim=64, num_hidden_layers=2,
             num_attention_heads=2, max_position_embeddings=TEXT_LEN, hidden_act="gelu",
+            bos_token_id=0, eos_token_id=1, pad_token_id=1,  # ids of _random_tokenizer's specials
         ),
         geometry_encoder_config=dict(num_layers=1, intermediate_size=256),
         detr_encoder_config=dict(num_layers=2, intermediate_size=256),
@@ -234,7 +235,10 @@ def _from_pretrained(cls, model_dir: Path, what: str):
     try:
         model, info = cls.from_pretrained(str(model_dir), attn_implementation="eager", output_loading_info=True)
     except (OSError, ValueError, RuntimeError, TypeError) as exc:
-        raise ModelLoadError(f"{what} checkpoint {model_dir}: cannot load ({str(exc).splitlines()[0]})") from exc
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if "mismatch" in msg:
+            msg = "weight shapes do not match config.json (size mismatch)"
+        raise ModelLoadError(f"{what} checkpoint {model_dir}: cannot load ({msg})") from exc
     missing = [k for k in info.get("missing_keys", []) if not k.endswith("position_ids")]
     mismatched = info.get("mismatched_keys", [])
     if missing or mismatched:
@@ -343,3 +347,11 @@ def get_dinov3(source: str | None, random: str | None = None, seed: int = 0) -> 
     if not source:
         raise ModelLoadError("DINOv3: give --dinov3 ID|DIR or one of --random-tiny/--random-full")
     return load_dinov3(source)
+
+
+def unwrap(obj):
+    """The transformers model inside a ``LoadedSam3``/``LoadedDinov3`` (bare models pass through).
+
+    Not ``getattr(obj, "model")``: ``DINOv3ViTModel.model`` is its encoder.
+    """
+    return obj.model if isinstance(obj, (LoadedSam3, LoadedDinov3)) else obj

@@ -1,7 +1,78 @@
-"""`clon` subcommands of the onboarding stage (placeholder until the stage registers its commands)."""
+"""`clon onboard`: CAD models -> an onboarded object set (templates, linguistic memory, cue statistics)."""
 
 from __future__ import annotations
 
+import argparse
+
+VLM_HELP = """where the linguistic memory comes from:
+  fallback             no model: dominant template colour ("Yellow object"), labelled colour-fallback
+  qwen:ID_OR_DIR       Qwen2.5-VL via transformers (hub id or local folder), greedy decoding
+  openai:URL#MODEL     OpenAI-compatible chat-completions server, e.g.
+                       openai:http://127.0.0.1:8000/v1#Qwen/Qwen2.5-VL-7B-Instruct (vLLM, Ollama, llama.cpp)
+  json:FILE            phrases you wrote, paper LM-O format {"-1": [...], "0": [...]} (keys: obj_XXXXXX
+                       or the 0-based position of the object in the set)
+(default: fallback)"""
+
 
 def register(sub) -> None:
-    """Add this stage's subcommands to the top-level parser."""
+    """Add ``clon onboard`` to the top-level parser."""
+    p = sub.add_parser(
+        "onboard",
+        help="CAD models -> 42 RGB-D templates, linguistic memory, e_app/g_dis (an onboarded object set)",
+        description=(
+            "Onboard an object set: render 42 RGB-D templates per object (icosphere level 1, 640x480, LINEMOD "
+            "intrinsics), write each object's linguistic memory with a VLM (or a fallback), and compute the "
+            "object-set statistics e_app and g_dis. Re-running on the same --out reuses finished objects."
+        ),
+        epilog=VLM_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("models", nargs="*", metavar="MODELS",
+                   help="a BOP models/ folder (obj_XXXXXX.ply in mm + models_info.json) or mesh files (.ply/.obj/.glb)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder of the onboarded object set")
+    p.add_argument("--sample", choices=["pybullet"],
+                   help="onboard the embedded sample set (duck, mug, jenga, lego, teddy from pybullet_data); "
+                        "its BOP models folder is written to DIR/models")
+    p.add_argument("--vlm", default="fallback", metavar="SPEC", help="linguistic-memory backend (see below)")
+    p.add_argument("--metadata", default=None, metavar="TEXT",
+                   help='set-level tag added to prompt Rule 2, e.g. "industrial object" (the paper\'s sentence)')
+    p.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of the input meshes (BOP: mm)")
+    p.add_argument("--names", default=None, metavar="A,B,...", help="comma-separated human names, one per object")
+    p.add_argument("--distance-mm", type=float, default=None,
+                   help="fixed template camera distance (CNOS: 400); default 2 x object diameter")
+    p.add_argument("--no-previews", action="store_true", help="do not write PNG previews (views/)")
+    p.set_defaults(func=run_onboard)
+
+
+def run_onboard(args) -> int:
+    from pathlib import Path
+
+    from clon.onboarding.objects import ObjectInputError
+    from clon.onboarding.onboard import OnboardConfig, onboard
+
+    out = Path(args.out)
+    inputs = list(args.models)
+    if args.sample:
+        if inputs:
+            raise ObjectInputError("give either MODELS or --sample, not both")
+        from clon.onboarding.sample_set import write_pybullet_sample
+
+        inputs = [str(write_pybullet_sample(out / "models"))]
+    if not inputs:
+        raise ObjectInputError("no object models given: pass a BOP models/ folder, mesh files, or --sample pybullet")
+    names = [n.strip() for n in args.names.split(",")] if args.names else None
+    config = OnboardConfig(out=out, vlm=args.vlm, metadata=args.metadata, units=args.units, names=names,
+                           distance_mm=args.distance_mm, previews=not args.no_previews)
+    report = onboard(inputs, config)
+    mem = report.memory
+    print(f"onboarded {len(mem.objects)} objects -> {out} "
+          f"({len(report.rendered)} rendered, {len(report.reused)} reused)")
+    for o in mem.objects:
+        t = report.render_seconds.get(o.info.obj_id)
+        timing = f"{t:.2f} s render" if t is not None else "reused"
+        print(f"  {o.info.obj_id:>4} {o.info.name:<16} e_app {o.e_app:.3f}  [{timing}]  {o.memory.source}: "
+              + "; ".join(o.memory.phrases))
+    print(f"  set: e_app {mem.e_app:.3f}  g_dis {mem.g_dis:.3f}  generic prompts {list(mem.generic_prompts)}")
+    for w in report.warnings:
+        print(f"warning: {w}")
+    return 0

@@ -1,7 +1,253 @@
-"""`clon` subcommands of the robot stage (placeholder until the stage registers its commands)."""
+"""`clon robot ...`: scan, calibrate, sim-bus, table-calibrate, pick (SO-101 over a Feetech bus).
+
+Only the standard library is imported at module level; numpy/OpenCV/the SDK load inside handlers.
+"""
 
 from __future__ import annotations
 
+import argparse
+import sys
+
+BAUD_HELP = "bus baud rate (SO-101 default 1000000)"
+
+
+def _add_port(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--port", required=required, help="serial port of the arm's bus adapter, e.g. /dev/ttyACM0")
+    p.add_argument("--baudrate", type=int, default=1_000_000, help=BAUD_HELP)
+
 
 def register(sub) -> None:
-    """Add this stage's subcommands to the top-level parser."""
+    robot = sub.add_parser(
+        "robot",
+        help="SO-101 arm: bus scan, calibration, camera-table calibration, pick-and-place",
+        description="Drive an SO-101 arm (6 Feetech STS3215 servos) over serial: scan the bus, calibrate "
+        "(LeRobot's file format), calibrate the top-down camera to the table, and pick a detected object.",
+    )
+    rsub = robot.add_subparsers(dest="robot_command", metavar="ROBOT_COMMAND", required=True)
+
+    p = rsub.add_parser("scan", help="list the motors answering on the bus",
+                        description="Broadcast-ping the bus and list every motor (id, model, SO-101 name). "
+                        "With --all-baudrates every supported rate is tried.")
+    _add_port(p)
+    p.add_argument("--all-baudrates", action="store_true", help="try every STS3215 baud rate")
+    p.set_defaults(func=_scan)
+
+    p = rsub.add_parser("calibrate", help="interactive LeRobot-style calibration, writes LeRobot's JSON",
+                        description="LeRobot's SO-101 procedure: put the arm in the middle of its range (ENTER), "
+                        "then move every joint through its full range (ENTER to stop). Offsets and limits are "
+                        "written to the motors and to --out (LeRobot's calibration JSON, reusable in LeRobot).")
+    _add_port(p)
+    p.add_argument("--out", required=True, help="calibration JSON to write")
+    p.add_argument("--no-configure", action="store_true",
+                   help="skip LeRobot's motor configuration (return delay 0, acceleration 254, P=16 I=0 D=32)")
+    p.set_defaults(func=_calibrate)
+
+    p = rsub.add_parser("sim-bus", help="start a simulated STS3215 bus on a pseudo-terminal and print its port",
+                        description="Six simulated STS3215 motors (ids 1-6) behind a pty, speaking the real "
+                        "protocol; use the printed port with every other `clon robot` command. Ctrl-C stops it.")
+    p.add_argument("--baudrate", type=int, default=1_000_000, help=BAUD_HELP)
+    p.add_argument("--speed", type=float, default=3000.0, help="motor speed when Goal_Velocity is 0 (ticks/s)")
+    p.add_argument("--fault", action="append", default=[], metavar="ID:KIND[@N]",
+                   help="inject a fault: KIND is silent, bad_checksum or overload; @N = after N goal writes")
+    p.add_argument("--calibrated", action="store_true",
+                   help="store the nominal calibration in the motors (use with --calibration of `pick`: see README)")
+    p.add_argument("--calibration-out", help="also write that nominal calibration as LeRobot JSON here")
+    p.set_defaults(func=_sim_bus)
+
+    p = rsub.add_parser("table-calibrate", help="camera-to-table homography from ArUco markers",
+                        description="Detect the ArUco markers of --layout in one top-down frame, fit the pixel -> "
+                        "table homography, save it (--out) and a check image with the markers and table grid. "
+                        "--base-xyz/--base-yaw save where the robot base stands on the table (a separate file).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--image", help="frame from the fixed top-down camera")
+    src.add_argument("--camera", type=int, help="OpenCV camera index to grab the frame from")
+    p.add_argument("--layout", help="marker layout JSON {dictionary, marker_size_m, markers: {id: [x, y]}} "
+                   "(default: ids 0-3 DICT_4X4_50 at the corners of a 0.40 x 0.30 m area)")
+    p.add_argument("--out", required=True, help="table calibration JSON to write")
+    p.add_argument("--check", help="check image to write (PNG/JPG)")
+    p.add_argument("--base-xyz", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="table origin in the robot base frame (m)")
+    p.add_argument("--base-yaw", type=float, default=0.0, help="table x axis angle in the base frame (deg)")
+    p.add_argument("--base-out", help="base-to-table JSON to write (needs --base-xyz)")
+    p.set_defaults(func=_table_calibrate)
+
+    p = rsub.add_parser(
+        "pick", help="detect an object, pick it and place it",
+        description="Capture a frame, detect --object (local bundle, detection server, or the --sim stand-in), "
+        "map the best box centre to the table, and run approach -> descend -> close -> lift -> place -> "
+        "open -> home with speed, acceleration and per-step caps. Any fault or Ctrl-C turns torque off. "
+        "--sim runs everything against a simulated bus and a synthetic top-down frame.",
+    )
+    p.add_argument("--object", required=True, help="name of the object to pick (as the detector names it)")
+    p.add_argument("--place", type=float, nargs=2, metavar=("X", "Y"), required=True,
+                   help="where to put it: table coordinates (m)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--image", help="top-down frame file")
+    src.add_argument("--camera", type=int, help="OpenCV camera index")
+    det = p.add_mutually_exclusive_group()
+    det.add_argument("--bundle", help="CLON bundle: detect locally with the torch-free runtime")
+    det.add_argument("--server", help="URL of a `clon serve` detection server")
+    p.add_argument("--sim", action="store_true",
+                   help="simulated bus + synthetic frame; detection by a labelled stand-in unless --bundle")
+    p.add_argument("--sim-target", type=float, nargs=2, default=(0.22, 0.17), metavar=("X", "Y"),
+                   help="where the synthetic frame puts the object (table m, --sim only)")
+    _add_port(p, required=False)
+    p.add_argument("--calibration", help="LeRobot calibration JSON of the arm (--sim: nominal)")
+    p.add_argument("--table", help="table calibration from `table-calibrate` (--sim: from the synthetic frame)")
+    p.add_argument("--base", help="base-to-table JSON (--sim: the simulated layout)")
+    p.add_argument("--dry-run", action="store_true", help="print the planned joint trajectory, move nothing")
+    p.add_argument("--min-score", type=float, default=0.0, help="ignore detections scoring below this")
+    p.add_argument("--grasp-height", type=float, default=0.015, help="gripper frame above the table when closing (m)")
+    p.add_argument("--approach-height", type=float, default=0.04, help="start of the straight descent above it (m)")
+    p.add_argument("--lift-height", type=float, default=0.10, help="carry height above the table (m)")
+    p.add_argument("--yaw", type=float, default=0.0, help="jaw yaw (wrist roll, deg)")
+    p.add_argument("--max-step-deg", type=float, default=4.0, help="largest joint change per goal (deg)")
+    p.add_argument("--velocity", type=int, default=1500, help="Goal_Velocity cap (ticks/s)")
+    p.add_argument("--acceleration", type=int, default=50, help="Acceleration register cap (0-254)")
+    p.add_argument("--write-calibration", action="store_true",
+                   help="store --calibration in the motors instead of refusing a mismatching arm")
+    p.set_defaults(func=_pick)
+
+
+# ---- handlers -------------------------------------------------------------------------------------
+def _scan(args) -> int:
+    from clon.robot.bus import FeetechBus
+    from clon.robot.control_table import BAUDRATES, SO101_MOTORS
+
+    names = {m.id: m.name for m in SO101_MOTORS}
+    rates = BAUDRATES if args.all_baudrates else (args.baudrate,)
+    total = 0
+    for baud in rates:
+        bus = FeetechBus(args.port, baudrate=baud)
+        bus.open()
+        try:
+            found = bus.scan()
+        finally:
+            bus.disconnect(disable_torque=False)
+        for mid, model in found.items():
+            print(f"{baud:>8} baud  id {mid:3d}  model {model:5d}  {names.get(mid, '(not an SO-101 id)')}")
+        total += len(found)
+    if total == 0:
+        print(f"no motor answered on {args.port} at {', '.join(map(str, rates))} baud", file=sys.stderr)
+        return 1
+    missing = sorted(set(names) - set(found)) if not args.all_baudrates else []
+    if missing:
+        print(f"missing SO-101 motors: {[names[i] for i in missing]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _calibrate(args) -> int:
+    import select
+
+    from clon.robot.bus import FeetechBus
+    from clon.robot.calibration import run_calibration
+
+    def wait(msg: str) -> None:
+        input(msg)
+
+    def enter_pressed() -> bool:
+        ready, _, _ = select.select([sys.stdin], [], [], 0)
+        if ready:
+            sys.stdin.readline()
+            return True
+        return False
+
+    def show(pos: dict) -> None:
+        print("\r" + "  ".join(f"{n}={v:4d}" for n, v in pos.items()), end="", flush=True)
+
+    bus = FeetechBus(args.port, baudrate=args.baudrate)
+    bus.connect()
+    try:
+        if not args.no_configure:
+            bus.configure_lerobot()
+        cal = run_calibration(bus, wait, enter_pressed, show)
+    finally:
+        bus.disconnect()
+    print()
+    path = cal.save(args.out)
+    for name, c in cal.motors.items():
+        print(f"{name:14s} id {c.id}  homing_offset {c.homing_offset:5d}  range [{c.range_min}, {c.range_max}]")
+    print(f"wrote {path} (LeRobot calibration format)")
+    return 0
+
+
+def _parse_fault(text: str) -> tuple[int, str, int]:
+    from clon.errors import ClonError
+    from clon.robot.sim_bus import FAULTS
+
+    try:
+        ident, rest = text.split(":", 1)
+        kind, _, after = rest.partition("@")
+        if kind not in FAULTS:
+            raise ValueError
+        return int(ident), kind, int(after or 0)
+    except ValueError:
+        raise ClonError(f"--fault {text!r}: expected ID:KIND[@N] with KIND in {FAULTS}") from None
+
+
+def _sim_bus(args) -> int:
+    import time
+
+    from clon.robot.calibration import default_calibration
+    from clon.robot.control_table import SO101_MOTORS
+    from clon.robot.sim_bus import SimBus
+
+    faults = [_parse_fault(f) for f in args.fault]
+    sim = SimBus(baudrate=args.baudrate, speed=args.speed)
+    if args.calibrated or args.calibration_out:
+        cal = default_calibration()
+        for m in SO101_MOTORS:
+            c = cal.motors[m.name]
+            sm = sim.motors[m.id]
+            sm.set("Homing_Offset", c.homing_offset)
+            sm.set("Min_Position_Limit", c.range_min)
+            sm.set("Max_Position_Limit", c.range_max)
+        if args.calibration_out:
+            print(f"nominal calibration: {cal.save(args.calibration_out)}")
+    port = sim.start()
+    for ident, kind, after in faults:
+        sim.inject(ident, kind, after)
+    print(f"simulated SO-101 bus (6 x STS3215, {args.baudrate} baud) on: {port}", flush=True)
+    print("use it as --port; Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.stop()
+    return 0
+
+
+def _grab(image: str | None, camera: int | None):
+    from clon.robot.frames import capture_frame
+
+    return capture_frame(image=image, camera=camera)
+
+
+def _table_calibrate(args) -> int:
+    from clon.errors import ClonError
+    from clon.robot.files import atomic_write_image
+    from clon.robot.table import DEFAULT_LAYOUT, BaseToTable, MarkerLayout, calibrate_table, check_image
+
+    if args.base_out and not args.base_xyz:
+        raise ClonError("--base-out needs --base-xyz X Y Z (and --base-yaw)")
+    layout = MarkerLayout.load(args.layout) if args.layout else DEFAULT_LAYOUT
+    frame = _grab(args.image, args.camera)
+    cal = calibrate_table(frame, layout)
+    print(f"homography from markers {cal.marker_ids}: rms error {cal.rms_error_m * 1000:.2f} mm -> {cal.save(args.out)}")
+    base = None
+    if args.base_xyz:
+        base = BaseToTable(tuple(args.base_xyz), args.base_yaw)
+        if args.base_out:
+            print(f"base-to-table transform -> {base.save(args.base_out)}")
+    if args.check:
+        print(f"check image -> {atomic_write_image(args.check, check_image(frame, cal, layout, base=base))}")
+    return 0
+
+
+def _pick(args) -> int:
+    from clon.robot.run_pick import run_pick
+
+    return run_pick(args)

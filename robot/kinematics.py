@@ -122,10 +122,13 @@ def solve_ik(
     approach_tol: float = math.radians(3.0),
     seeds: np.ndarray | None = None,
     max_iter: int = 200,
+    approach_weight: float = 0.05,
 ) -> IKResult:
     """Joint angles that put the gripper frame at ``target`` (m, base frame) approaching along ``approach``.
 
-    ``roll`` (rad) is a soft preference for wrist_roll (the jaw yaw); position and approach are hard.
+    ``roll`` (rad) is a soft preference for wrist_roll (the jaw yaw). Position must be met within
+    ``position_tol`` and the approach within ``approach_tol``; a small ``approach_weight`` with a wide
+    tolerance makes the approach a preference (transit poses, where only the position matters).
     Limits default to the URDF's; the calibration's narrower limits can be passed in.
     """
     target = np.asarray(target, dtype=float).reshape(3)
@@ -145,14 +148,14 @@ def solve_ik(
                 [0.0, 1.2, -0.3, 0.3, roll],
             ]
         )
-    w_dir, w_roll = 0.05, 1e-3
+    w_dir, w_roll = float(approach_weight), 1e-3
     best: IKResult | None = None
     for seed in seeds:
-        q = np.clip(np.array(seed, dtype=float), lo, hi)
-        # Pan seeds from the target's azimuth; the URDF's pan sign is found by trying both.
-        for pan_sign in (1.0, -1.0):
-            q[0] = np.clip(pan_sign * pan0 + seed[0], lo[0], hi[0])
-            qi = q.copy()
+        # The seed as given (continuity with the previous pose), then with pan aimed at the target's
+        # azimuth, both signs (the URDF's pan turns opposite to atan2 in the base frame).
+        for pan in (seed[0], -pan0, pan0):
+            qi = np.clip(np.array(seed, dtype=float), lo, hi)
+            qi[0] = np.clip(pan, lo[0], hi[0])
             lam = 1e-3
             r, jac = _residual_and_jacobian(qi, target, approach, w_dir, roll, w_roll)
             cost = float(r @ r)
@@ -177,7 +180,7 @@ def solve_ik(
             res = IKResult(qi, perr, aerr)
             if best is None or (perr + 0.01 * aerr) < (best.position_error + 0.01 * best.approach_error):
                 best = res
-            if perr <= position_tol * 0.05 and aerr <= approach_tol * 0.1:
+            if perr <= position_tol * 0.25 and aerr <= approach_tol:
                 return res
     assert best is not None
     if best.position_error > position_tol or best.approach_error > approach_tol:

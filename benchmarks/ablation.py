@@ -1,0 +1,86 @@
+"""Ablations over the runtime's switches (paper Tables 3, 4 and 8): one detector run + BOP AP per setting.
+
+Each setting runs through :mod:`clon.benchmarks.scaleout` into its own work folder, so an interrupted
+sweep resumes; the table is written as JSON + markdown.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from clon.artifacts import bop
+from clon.benchmarks import evaluation as ev
+from clon.benchmarks import scaleout
+
+# Table 4: prompt granularity (linguistic memory use)
+PROMPT_STUDY = [
+    ("only object", {"prompt_set": "generic"}),
+    ("object + color", {"prompt_set": "generic+colour"}),
+    ("object + top 1", {"prompt_set": "generic+top1"}),
+    ("object + top 1 + color", {"prompt_set": "generic+top1+colour"}),
+    ("full", {"prompt_set": "full"}),
+]
+# Table 3, rows 3-5: same LM proposals, different cue weights
+WEIGHT_STUDY = [
+    ("equal (1/3, 1/3, 1/3)", {"weights": "equal"}),
+    ("semantic only (1, 0, 0)", {"weights": "semantic"}),
+    ("calibrated (ours)", {"weights": "calibrated"}),
+]
+# Table 8: the paper's weight grid (semantic, appearance, geometric)
+TABLE8_GRID = (
+    [(1.0, 0.0, 0.0)]
+    + [(round(1 - a, 2), a, 0.0) for a in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)]
+    + [(round(1 - g, 2), 0.0, g) for g in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)]
+    + [(0.6, 0.2, 0.2), (0.7, 0.1, 0.2), (0.75, 0.05, 0.2), (0.5, 0.2, 0.3), (0.6, 0.1, 0.3), (0.65, 0.05, 0.3),
+       (0.1, 0.7, 0.2), (0.2, 0.7, 0.1), (0.25, 0.7, 0.05), (0.33, 0.33, 0.33)]
+)
+GRID_STUDY = [(f"({s:g}, {a:g}, {g:g})", {"weights": (s, a, g)}) for s, a, g in TABLE8_GRID]
+STUDIES = {"prompts": PROMPT_STUDY, "weights": WEIGHT_STUDY, "grid": GRID_STUDY}
+
+
+@dataclass
+class AblationRow:
+    label: str
+    config: dict
+    ap_bbox: float
+    ap_segm: float
+    n_dets: int
+
+
+def slug(label: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-") or "setting"
+
+
+def run_ablation(spec: scaleout.RunSpec, settings, es: ev.EvalSet, work_root: str | Path, ray_address: str | None = None,
+                 use_ray: bool = False, bbox_type: str = "amodal", progress: bool = True) -> list[AblationRow]:
+    rows = []
+    for label, overrides in settings:
+        s = replace(spec, config={**spec.config, **overrides})
+        work = Path(work_root) / slug(label)
+        if use_ray:
+            recs = scaleout.run_ray(s, es.images, work, address=ray_address, progress=progress)
+        else:
+            recs = scaleout.run_local(s, es.images, work, progress=progress)
+        rep = ev.evaluate(es, recs, method=slug(label), bbox_type=bbox_type)
+        rows.append(AblationRow(label, {k: (list(v) if isinstance(v, tuple) else v) for k, v in overrides.items()},
+                                rep.bbox.ap, rep.segm.ap, rep.bbox.n_dets))
+    return rows
+
+
+def table_markdown(rows: list[AblationRow], title: str) -> str:
+    lines = [f"# {title}", "", "| setting | AP det | AP seg | detections |", "|---|---|---|---|"]
+    best = max((r.ap_bbox for r in rows), default=None)
+    for r in rows:
+        mark = "**" if best is not None and r.ap_bbox == best else ""
+        lines.append(f"| {r.label} | {mark}{r.ap_bbox:.3f}{mark} | {r.ap_segm:.3f} | {r.n_dets} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_table(rows: list[AblationRow], out_dir: str | Path, study: str, dataset: str) -> dict[str, Path]:
+    out_dir = Path(out_dir)
+    paths = {"json": out_dir / f"ablation_{study}_{dataset}.json", "md": out_dir / f"ablation_{study}_{dataset}.md"}
+    bop.write_json_atomic(paths["json"], {"study": study, "dataset": dataset, "rows": [r.__dict__ for r in rows]})
+    bop.write_bytes_atomic(paths["md"], table_markdown(rows, f"Ablation '{study}' on {dataset}").encode())
+    return paths

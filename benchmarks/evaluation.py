@@ -1,0 +1,428 @@
+"""BOP 2D detection / segmentation AP (paper Tables 1, 3, 4, 7, 8) and the visible-fraction table (Table 9).
+
+The AP is the BOP toolkit's (``scripts/eval_bop22_coco.py``): pycocotools ``COCOeval`` over the images a
+targets file selects, IoU 0.50:0.05:0.95, 101 recall points, maxDets 100, mean over objects (COCO
+categories = BOP object ids). GT boxes are amodal (``bbox_obj``) by default, modal (``bbox_visib``) as an
+option; GT segmentation is ``mask_visib`` and GT without any visible pixel is dropped, as in the toolkit.
+
+GT with ``visib_fract < 0.1`` carries BOP's ``ignore`` flag: a detection that matches it is neither a true
+nor a false positive, and it is not needed for recall. Stock ``COCOeval._prepare`` overwrites ``ignore``
+with ``iscrowd``. Setting ``iscrowd = 1`` instead would be wrong twice: crowd GT uses
+intersection-over-detection-area as IoU and can absorb any number of detections. So the flag is stored
+under ``bop_ignore`` (which pycocotools does not touch), ``iscrowd`` stays 0 (normal IoU, one match per
+GT), and :class:`BopCOCOeval` re-applies the flag right after the stock ``_prepare``.
+``keep_ignore=False`` reproduces the stock behaviour (every GT counts).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from clon.artifacts import bop
+from clon.errors import ClonError
+
+IOU_THRS = np.linspace(0.5, 0.95, 10)
+N_VISIB_BINS = 10
+VISIB_IOU = 0.5  # Table 9: a GT counts as recalled by a same-object detection with box IoU > 0.5
+
+
+class EvalError(ClonError):
+    pass
+
+
+@dataclass
+class GtEntry:
+    """One GT instance as the evaluator needs it (everything from the BOP GT files + mask_visib)."""
+
+    scene_id: int
+    im_id: int
+    gt_idx: int
+    obj_id: int
+    bbox_amodal: list[float]  # bbox_obj [x, y, w, h]
+    bbox_modal: list[float]  # bbox_visib
+    segm: dict  # RLE of mask_visib
+    area: int  # visible pixels
+    visib_fract: float
+
+
+@dataclass
+class EvalSet:
+    """The GT side of an evaluation: selected images, their sizes, their GT, the object ids."""
+
+    images: list[tuple[int, int]]  # (scene_id, im_id), sorted
+    sizes: dict[tuple[int, int], tuple[int, int]]  # (height, width)
+    gts: list[GtEntry]
+    obj_ids: list[int]
+    name: str = "dataset"
+
+
+@dataclass
+class APResult:
+    ap: float  # mean over objects and IoU 0.50:0.95 (BOP's AP)
+    ap50: float
+    ap75: float
+    per_object: dict[int, float]  # obj_id -> AP (-1 = no non-ignored GT of that object)
+    ar100: float
+    n_dets: int
+    n_gt: int
+    n_gt_ignored: int
+
+
+@dataclass
+class VisibBin:
+    lo: float
+    hi: float
+    recalled: int
+    total: int
+
+    @property
+    def rate(self) -> float | None:
+        return self.recalled / self.total if self.total else None
+
+
+@dataclass
+class EvalReport:
+    dataset: str
+    method: str
+    n_images: int
+    bbox: APResult | None
+    segm: APResult | None
+    visib: list[VisibBin]
+    config: dict
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def visib_total(self) -> tuple[int, int]:
+        return sum(b.recalled for b in self.visib), sum(b.total for b in self.visib)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        rec, tot = self.visib_total
+        d["visib_total"] = {"recalled": rec, "total": tot, "rate": rec / tot if tot else None}
+        for b, db in zip(self.visib, d["visib"]):
+            db["rate"] = b.rate
+        for k in ("bbox", "segm"):
+            if d[k] is not None:
+                d[k]["per_object"] = {str(o): v for o, v in d[k]["per_object"].items()}
+        return d
+
+
+# ----------------------------------------------------------------------------------------------------
+# GT from a dataset
+# ----------------------------------------------------------------------------------------------------
+
+
+def load_eval_set(ds: bop.BopDataset, targets: str = "bop19", images: Sequence[tuple[int, int]] | None = None) -> EvalSet:
+    """Read the GT of the target images (``images`` overrides the targets file)."""
+    sel = sorted(set(images)) if images is not None else ds.target_images(targets)
+    if not sel:
+        raise EvalError(f"{ds.targets_path(targets)}: selects no images")
+    gts: list[GtEntry] = []
+    sizes = {}
+    for scene_id, im_id in sel:
+        insts = ds.gt(scene_id, im_id)
+        h = w = None
+        for gi, g in enumerate(insts):
+            p = ds.mask_path(scene_id, im_id, gi, visib=True)
+            m = ds.load_mask(scene_id, im_id, gi, visib=True)
+            h, w = m.shape
+            area = int(m.sum())
+            if area < 1:  # BOP's COCO GT drops instances with no visible pixel
+                continue
+            if g.visib_fract is None:
+                raise EvalError(f"{p.parent.parent / 'scene_gt_info.json'}: image {im_id} gt {gi}: missing visib_fract")
+            gts.append(
+                GtEntry(scene_id, im_id, gi, g.obj_id, [float(v) for v in g.bbox_obj], [float(v) for v in g.bbox_visib],
+                        bop.mask_to_rle(m), area, float(g.visib_fract))
+            )
+        if h is None:
+            cam = ds.camera()
+            h, w = int(cam["height"]), int(cam["width"])
+        sizes[(scene_id, im_id)] = (int(h), int(w))
+    try:
+        obj_ids = sorted(ds.models_info())
+    except bop.BopFormatError:
+        obj_ids = sorted({g.obj_id for g in gts})
+    return EvalSet(images=list(sel), sizes=sizes, gts=gts, obj_ids=obj_ids, name=ds.name)
+
+
+# ----------------------------------------------------------------------------------------------------
+# COCO AP with BOP's ignore flag
+# ----------------------------------------------------------------------------------------------------
+
+
+def _cocoeval_cls():
+    from pycocotools.cocoeval import COCOeval
+
+    class BopCOCOeval(COCOeval):
+        """COCOeval that keeps BOP's ignore flag (stored as ``bop_ignore``) instead of overwriting it."""
+
+        keep_ignore = True
+
+        def _prepare(self):
+            super()._prepare()
+            if self.keep_ignore:
+                for gts in self._gts.values():
+                    for g in gts:
+                        g["ignore"] = int(bool(g.get("bop_ignore", 0)) or bool(g.get("iscrowd", 0)))
+
+    return BopCOCOeval
+
+
+def coco_gt_dict(es: EvalSet, bbox_type: str = "amodal", ignore_below: float = bop.IGNORE_VISIB_FRACT):
+    """COCO GT dict + (scene_id, im_id) -> COCO image id."""
+    if bbox_type not in ("amodal", "modal"):
+        raise EvalError(f"bbox_type: expected 'amodal' or 'modal', got {bbox_type!r}")
+    img_ids = {key: i for i, key in enumerate(es.images)}
+    images = [{"id": i, "height": es.sizes[k][0], "width": es.sizes[k][1]} for k, i in img_ids.items()]
+    anns = []
+    for n, g in enumerate(es.gts):
+        anns.append({
+            "id": n + 1,
+            "image_id": img_ids[(g.scene_id, g.im_id)],
+            "category_id": g.obj_id,
+            "bbox": list(g.bbox_amodal if bbox_type == "amodal" else g.bbox_modal),
+            "segmentation": dict(g.segm),
+            "area": g.area,
+            "iscrowd": 0,
+            "bop_ignore": int(g.visib_fract < ignore_below),
+        })
+    cats = [{"id": o, "name": str(o)} for o in es.obj_ids]
+    return {"images": images, "annotations": anns, "categories": cats}, img_ids
+
+
+def coco_ap(
+    es: EvalSet,
+    records: Sequence[dict],
+    ann_type: str = "bbox",
+    bbox_type: str = "amodal",
+    keep_ignore: bool = True,
+    ignore_below: float = bop.IGNORE_VISIB_FRACT,
+) -> APResult:
+    """BOP AP of ``records`` (BOP result dicts) against ``es``; records outside ``es.images`` are dropped."""
+    from pycocotools.coco import COCO
+
+    if ann_type not in ("bbox", "segm"):
+        raise EvalError(f"ann_type: expected 'bbox' or 'segm', got {ann_type!r}")
+    gt_dict, img_ids = coco_gt_dict(es, bbox_type, ignore_below)
+    dts = []
+    for r in records:
+        key = (r["scene_id"], r["image_id"])
+        if key not in img_ids:
+            continue
+        if ann_type == "bbox" and not r.get("bbox"):
+            continue
+        if ann_type == "segm" and not r.get("segmentation"):
+            continue
+        d = {"image_id": img_ids[key], "category_id": r["category_id"], "score": float(r["score"])}
+        if ann_type == "bbox":
+            d["bbox"] = [float(v) for v in r["bbox"]]
+        else:
+            d["segmentation"] = dict(r["segmentation"])
+        dts.append(d)
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_gt = COCO()
+        coco_gt.dataset = gt_dict
+        coco_gt.createIndex()
+        coco_dt = _load_res(coco_gt, dts, ann_type)
+        ev = _cocoeval_cls()(coco_gt, coco_dt, ann_type)
+        ev.keep_ignore = keep_ignore
+        ev.params.imgIds = sorted(coco_gt.getImgIds())
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    prec = ev.eval["precision"]  # [T, R, K, A, M]
+    per_obj = {}
+    for k, cat in enumerate(ev.params.catIds):
+        p = prec[:, :, k, 0, -1]
+        p = p[p > -1]
+        per_obj[int(cat)] = float(p.mean()) if p.size else -1.0
+    n_ign = sum(1 for a in gt_dict["annotations"] if a["bop_ignore"]) if keep_ignore else 0
+    stats = [max(0.0, float(s)) for s in ev.stats]  # COCO writes -1 when nothing is defined
+    return APResult(ap=stats[0], ap50=stats[1], ap75=stats[2], per_object=per_obj, ar100=stats[8],
+                    n_dets=len(dts), n_gt=len(gt_dict["annotations"]), n_gt_ignored=n_ign)
+
+
+def _load_res(coco_gt, dts: list[dict], ann_type: str):
+    """``COCO.loadRes`` for a list, also for an empty one (which stock loadRes cannot take)."""
+    from pycocotools.coco import COCO
+
+    if dts:
+        return coco_gt.loadRes(dts)
+    res = COCO()
+    res.dataset = {"images": list(coco_gt.dataset["images"]), "categories": list(coco_gt.dataset["categories"]),
+                   "annotations": []}
+    res.createIndex()
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------
+# Visible-fraction table (paper Table 9)
+# ----------------------------------------------------------------------------------------------------
+
+
+def box_iou_xywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU matrix [len(a), len(b)] of [x, y, w, h] boxes (COCO convention: no +1)."""
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    ax2, ay2 = a[:, 0] + a[:, 2], a[:, 1] + a[:, 3]
+    bx2, by2 = b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]
+    iw = np.clip(np.minimum(ax2[:, None], bx2[None]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(ay2[:, None], by2[None]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = iw * ih
+    union = (a[:, 2] * a[:, 3])[:, None] + (b[:, 2] * b[:, 3])[None] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def visib_bin(vf: float, n_bins: int = N_VISIB_BINS) -> int:
+    return min(int(np.floor(vf * n_bins + 1e-9)), n_bins - 1)
+
+
+def recalled_gt(es: EvalSet, records: Sequence[dict], bbox_type: str = "amodal", iou_thr: float = VISIB_IOU,
+                min_score: float = 0.0) -> np.ndarray:
+    """bool per ``es.gts``: matched one-to-one (greedy by score) by a same-object detection with box IoU > thr."""
+    by_key: dict[tuple[int, int, int], list[int]] = {}
+    for n, g in enumerate(es.gts):
+        by_key.setdefault((g.scene_id, g.im_id, g.obj_id), []).append(n)
+    dets: dict[tuple[int, int, int], list[dict]] = {}
+    for r in records:
+        if r.get("bbox") and float(r["score"]) >= min_score:
+            dets.setdefault((r["scene_id"], r["image_id"], r["category_id"]), []).append(r)
+    hit = np.zeros(len(es.gts), bool)
+    for key, gis in by_key.items():
+        ds = sorted(dets.get(key, []), key=lambda r: -float(r["score"]))
+        if not ds:
+            continue
+        gb = [es.gts[i].bbox_amodal if bbox_type == "amodal" else es.gts[i].bbox_modal for i in gis]
+        ious = box_iou_xywh([d["bbox"] for d in ds], gb)
+        for di in range(len(ds)):
+            cand = np.where(~hit[gis] & (ious[di] > iou_thr))[0]
+            if cand.size:
+                hit[gis[cand[np.argmax(ious[di, cand])]]] = True
+    return hit
+
+
+def visib_table(es: EvalSet, records: Sequence[dict], bbox_type: str = "amodal", iou_thr: float = VISIB_IOU,
+                n_bins: int = N_VISIB_BINS, min_score: float = 0.0) -> list[VisibBin]:
+    hit = recalled_gt(es, records, bbox_type, iou_thr, min_score)
+    bins = [VisibBin(i / n_bins, (i + 1) / n_bins, 0, 0) for i in range(n_bins)]
+    for g, h in zip(es.gts, hit):
+        b = bins[visib_bin(g.visib_fract, n_bins)]
+        b.total += 1
+        b.recalled += int(h)
+    return bins
+
+
+# ----------------------------------------------------------------------------------------------------
+# One evaluation + its outputs
+# ----------------------------------------------------------------------------------------------------
+
+
+def evaluate(es: EvalSet, records: Sequence[dict], method: str = "clon", bbox_type: str = "amodal",
+             keep_ignore: bool = True, ann_types: Sequence[str] = ("bbox", "segm")) -> EvalReport:
+    """bbox + segm AP and the visible-fraction table; an empty result set gives AP 0 and a warning."""
+    records = list(records)
+    bop.validate_results(records)
+    warns = []
+    keys = set(es.images)
+    n_in = sum(1 for r in records if (r["scene_id"], r["image_id"]) in keys)
+    if not records:
+        warns.append("the result set is empty: AP is 0")
+    elif n_in == 0:
+        warns.append(f"none of the {len(records)} detections is in a target image of {es.name}: AP is 0")
+    elif n_in < len(records):
+        warns.append(f"{len(records) - n_in} of {len(records)} detections are outside the target images and were dropped")
+    unknown = sorted({r["category_id"] for r in records} - set(es.obj_ids))
+    if unknown:
+        warns.append(f"detections name object ids that are not in {es.name}: {unknown[:10]}")
+    if "segm" in ann_types and records and not any("segmentation" in r for r in records):
+        warns.append("no detection has a segmentation: segm AP is 0")
+    for w in warns:
+        warnings.warn(w, stacklevel=2)
+    res = {k: coco_ap(es, records, k, bbox_type, keep_ignore) if k in ann_types else None for k in ("bbox", "segm")}
+    vis = visib_table(es, records, bbox_type)
+    cfg = {"bbox_type": bbox_type, "keep_ignore": keep_ignore, "ignore_below": bop.IGNORE_VISIB_FRACT,
+           "iou_thrs": [round(float(t), 2) for t in IOU_THRS], "visib_iou": VISIB_IOU}
+    return EvalReport(es.name, method, len(es.images), res["bbox"], res["segm"], vis, cfg, warns)
+
+
+def _fmt(v: float | None, pct: bool = False) -> str:
+    if v is None or v < 0:
+        return "-"
+    return f"{100 * v:.1f}%" if pct else f"{v:.3f}"
+
+
+def report_markdown(rep: EvalReport) -> str:
+    lines = [f"# {rep.method} on {rep.dataset} ({rep.n_images} images, {rep.config['bbox_type']} GT boxes)", ""]
+    lines += ["| task | AP | AP50 | AP75 | AR100 | detections | GT (ignored) |", "|---|---|---|---|---|---|---|"]
+    for name, r in (("bbox", rep.bbox), ("segm", rep.segm)):
+        if r is not None:
+            lines.append(f"| {name} | {_fmt(r.ap)} | {_fmt(r.ap50)} | {_fmt(r.ap75)} | {_fmt(r.ar100)} | {r.n_dets} | "
+                         f"{r.n_gt} ({r.n_gt_ignored}) |")
+    objs = sorted(set((rep.bbox or rep.segm).per_object)) if (rep.bbox or rep.segm) else []
+    if objs:
+        lines += ["", "| obj_id | AP bbox | AP segm |", "|---|---|---|"]
+        for o in objs:
+            lines.append(f"| {o} | {_fmt(rep.bbox.per_object.get(o) if rep.bbox else None)} | "
+                         f"{_fmt(rep.segm.per_object.get(o) if rep.segm else None)} |")
+    rec, tot = rep.visib_total
+    lines += ["", f"Visible fraction (GT recalled by a same-object detection with box IoU > {rep.config['visib_iou']}):", "",
+              "| visible fraction | recalled | share |", "|---|---|---|",
+              f"| total | {rec}/{tot} | {_fmt(rec / tot if tot else None, True)} |"]
+    for b in rep.visib:
+        lines.append(f"| {round(100 * b.lo)}-{round(100 * b.hi)}% | {b.recalled}/{b.total} | {_fmt(b.rate, True)} |")
+    if rep.warnings:
+        lines += [""] + [f"> warning: {w}" for w in rep.warnings]
+    return "\n".join(lines) + "\n"
+
+
+def plot_visib_png(rep: EvalReport) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    xs = np.arange(len(rep.visib))
+    rates = [b.rate if b.rate is not None else np.nan for b in rep.visib]
+    ax.bar(xs, [100 * r if r == r else 0 for r in rates], color="tab:blue")
+    for x, b in zip(xs, rep.visib):
+        ax.text(x, 2 + (100 * b.rate if b.rate is not None else 0), f"{b.recalled}/{b.total}" if b.total else "-",
+                ha="center", fontsize=7)
+    ax.set_xticks(xs, [f"{round(100 * b.lo)}-{round(100 * b.hi)}" for b in rep.visib], rotation=45, fontsize=7)
+    ax.set_ylim(0, 110)
+    ax.set_xlabel("visible fraction (%)")
+    ax.set_ylabel("GT recalled (%)")
+    ap = rep.bbox.ap if rep.bbox else float("nan")
+    ax.set_title(f"{rep.method} on {rep.dataset}: bbox AP {ap:.3f}", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def write_report(rep: EvalReport, out_dir: str | Path, stem: str | None = None, png: bool = True) -> dict[str, Path]:
+    """``<stem>.json``, ``<stem>.md`` and ``<stem>_visib.png`` in ``out_dir`` (each written atomically)."""
+    out_dir = Path(out_dir)
+    stem = stem or f"scores_{rep.method}_{rep.dataset}"
+    paths = {"json": out_dir / f"{stem}.json", "md": out_dir / f"{stem}.md"}
+    bop.write_json_atomic(paths["json"], rep.to_json())
+    bop.write_bytes_atomic(paths["md"], report_markdown(rep).encode())
+    if png:
+        paths["png"] = out_dir / f"{stem}_visib.png"
+        bop.write_bytes_atomic(paths["png"], plot_visib_png(rep))
+    return paths
+
+
+def load_report_json(path: str | Path) -> dict:
+    with open(path) as f:
+        return json.load(f)

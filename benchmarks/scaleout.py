@@ -1,0 +1,219 @@
+"""Run a detector over the target images of a BOP dataset, in one process or sharded over a Ray cluster.
+
+Both paths write one result file per image (``WORK/SSSSSS_IIIIII.json``, atomically) and skip images
+whose file exists, so a crashed or interrupted run resumes where it stopped. The final result list is
+gathered from those files in (scene, image) order, so a Ray run gives the same records as a
+single-process run (up to the measured ``time`` of each image).
+
+What runs is described by a picklable :class:`RunSpec`: a ``factory`` (``"module:function"``) builds,
+once per process / Ray actor, a callable ``(ds, scene_id, im_id) -> list[BOP record]``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+from clon.artifacts import bop
+from clon.errors import ClonError
+
+DEFAULT_FACTORY = "clon.benchmarks.scaleout:bundle_detector"
+
+
+class RunError(ClonError):
+    pass
+
+
+@dataclass
+class RunSpec:
+    dataset: str
+    split: str = "test"
+    factory: str = DEFAULT_FACTORY
+    bundle: str | None = None
+    config: dict = field(default_factory=dict)  # DetectorConfig fields
+    use_depth: bool = True
+    threads: int | None = None  # onnxruntime threads per process / actor
+    options: dict = field(default_factory=dict)  # extra factory arguments (e.g. oracle settings)
+
+
+ImageFn = Callable[[bop.BopDataset, int, int], list]
+
+
+def build(spec: RunSpec) -> ImageFn:
+    mod, _, name = spec.factory.partition(":")
+    try:
+        fn = getattr(importlib.import_module(mod), name)
+    except (ImportError, AttributeError) as exc:
+        raise RunError(f"detector factory {spec.factory!r} cannot be imported: {exc}") from None
+    return fn(spec)
+
+
+def _image_inputs(ds: bop.BopDataset, scene_id: int, im_id: int, use_depth: bool):
+    rgb = ds.load_rgb(scene_id, im_id)
+    if not use_depth:
+        return rgb, None, None
+    return rgb, ds.load_depth_mm(scene_id, im_id), ds.cam(scene_id, im_id).K
+
+
+def bundle_detector(spec: RunSpec, proposal_source=None) -> ImageFn:
+    """The runtime Detector of ``spec.bundle`` (SAM 3 proposals unless a proposal source is given)."""
+    from clon.runtime.detector import Detector, DetectorConfig
+    from clon.runtime.sessions import SessionOptions
+
+    if not spec.bundle:
+        raise RunError("no bundle given (--bundle BUNDLE.clon)")
+    cfg = dict(spec.config)
+    if isinstance(cfg.get("weights"), list):
+        cfg["weights"] = tuple(cfg["weights"])
+    det = Detector.from_bundle(spec.bundle, config=DetectorConfig(**cfg), session_options=SessionOptions(threads=spec.threads),
+                               proposal_source=proposal_source)
+
+    def run(ds: bop.BopDataset, scene_id: int, im_id: int) -> list:
+        if proposal_source is not None and hasattr(proposal_source, "set_image"):
+            proposal_source.set_image(ds, scene_id, im_id)
+        rgb, depth, K = _image_inputs(ds, scene_id, im_id, spec.use_depth)
+        return det(rgb, depth, K).to_bop(scene_id, im_id)
+
+    return run
+
+
+# ----------------------------------------------------------------------------------------------------
+# Per-image result files
+# ----------------------------------------------------------------------------------------------------
+
+
+def image_file(work: Path, scene_id: int, im_id: int) -> Path:
+    return Path(work) / f"{scene_id:06d}_{im_id:06d}.json"
+
+
+def claim_work(work: Path, spec: RunSpec) -> None:
+    """Tie a work folder to one run: resuming is only safe when the detector settings are the same."""
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    key = {k: v for k, v in spec.__dict__.items() if k != "threads"}
+    key["dataset"] = str(Path(spec.dataset).resolve())
+    key["bundle"] = str(Path(spec.bundle).resolve()) if spec.bundle else None
+    key = json.loads(json.dumps(key, default=list))
+    p = work / "run.json"
+    if p.is_file():
+        old = json.loads(p.read_text())
+        if old != key:
+            raise RunError(f"{work}: holds results of a different run ({old}), not of {key}; "
+                           "delete the folder or choose another output folder")
+    else:
+        bop.write_json_atomic(p, key)
+
+
+def done_images(work: Path, images: Sequence[tuple[int, int]]) -> set[tuple[int, int]]:
+    return {k for k in images if image_file(work, *k).is_file()}
+
+
+def save_image_records(work: Path, scene_id: int, im_id: int, records: list) -> None:
+    for r in records:
+        if (r.get("scene_id"), r.get("image_id")) != (scene_id, im_id):
+            raise RunError(f"detector returned a record for scene {r.get('scene_id')} image {r.get('image_id')} "
+                           f"while running scene {scene_id} image {im_id}")
+    bop.validate_results(records)
+    bop.write_bytes_atomic(image_file(work, scene_id, im_id), json.dumps(records).encode())
+
+
+def gather(work: Path, images: Sequence[tuple[int, int]]) -> list[dict]:
+    out = []
+    for k in sorted(images):
+        p = image_file(work, *k)
+        if not p.is_file():
+            raise RunError(f"{p}: result of scene {k[0]} image {k[1]} is missing (run again to resume)")
+        out += json.loads(p.read_text())
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Runners
+# ----------------------------------------------------------------------------------------------------
+
+
+def run_local(spec: RunSpec, images: Sequence[tuple[int, int]], work: str | Path, progress: bool = True,
+              fn: ImageFn | None = None) -> list[dict]:
+    """Single process; ``fn`` reuses an already-built detector (ablations build one per setting)."""
+    from tqdm import tqdm
+
+    work = Path(work)
+    claim_work(work, spec)
+    todo = [k for k in sorted(images) if k not in done_images(work, images)]
+    if todo:
+        fn = fn or build(spec)
+        ds = bop.BopDataset(spec.dataset, spec.split)
+        for scene_id, im_id in tqdm(todo, desc="detect", unit="img", disable=not progress):
+            save_image_records(work, scene_id, im_id, fn(ds, scene_id, im_id))
+    return gather(work, images)
+
+
+def _actor_class():
+    import ray
+
+    @ray.remote(num_cpus=1)
+    class Worker:
+        """One detector per actor, built once; processes the images it is handed."""
+
+        def __init__(self, spec: RunSpec):
+            self.spec = spec
+            self.fn = build(spec)
+            self.ds = bop.BopDataset(spec.dataset, spec.split)
+
+        def run(self, scene_id: int, im_id: int, work: str) -> tuple[int, int]:
+            save_image_records(Path(work), scene_id, im_id, self.fn(self.ds, scene_id, im_id))
+            return scene_id, im_id
+
+    return Worker
+
+
+def run_ray(spec: RunSpec, images: Sequence[tuple[int, int]], work: str | Path, address: str | None = None,
+            num_workers: int | None = None, progress: bool = True) -> list[dict]:
+    """Shard the images over Ray actors (a local 2-CPU cluster unless ``address`` names one).
+
+    The work folder must be visible to every worker (shared file system on a real cluster).
+    """
+    import ray
+    from tqdm import tqdm
+
+    work = Path(work).resolve()
+    claim_work(work, spec)
+    todo = [k for k in sorted(images) if k not in done_images(work, images)]
+    if not todo:
+        return gather(work, images)
+    spec = RunSpec(**{**spec.__dict__, "dataset": str(Path(spec.dataset).resolve()),
+                      "bundle": str(Path(spec.bundle).resolve()) if spec.bundle else None})
+    started = False
+    if not ray.is_initialized():
+        kw = {"address": address} if address else {"num_cpus": num_workers or min(2, os.cpu_count() or 1)}
+        ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kw)
+        started = True
+    try:
+        n = num_workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        n = max(1, min(n, len(todo)))
+        Worker = _actor_class()
+        actors = [Worker.remote(spec) for _ in range(n)]
+        pending = {}
+        queue = list(todo)
+        for a in actors:  # one image in flight per actor; hand out the next when one finishes
+            if queue:
+                pending[a.run.remote(*queue.pop(0), str(work))] = a
+        bar = tqdm(total=len(todo), desc=f"detect (ray x{n})", unit="img", disable=not progress)
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            a = pending.pop(ready[0])
+            ray.get(ready[0])  # re-raises a worker error here
+            bar.update(1)
+            if queue:
+                pending[a.run.remote(*queue.pop(0), str(work))] = a
+        bar.close()
+        for a in actors:
+            ray.kill(a)
+    finally:
+        if started:
+            ray.shutdown()
+    return gather(work, images)

@@ -1,0 +1,469 @@
+"""``clon synth``: rendered BOP-format test scenes (no BOP dataset can be downloaded here).
+
+Per scene: the set's objects (with repeats) and optional distractors are dropped with pybullet onto a
+textured plane (optionally inside a bin); K cameras on a hemisphere look at the pile. Each image gets
+RGB, depth (uint16, ``depth * depth_scale = mm``), ``mask/`` (full silhouette) and ``mask_visib/`` per
+GT instance, and the scene's ``scene_camera.json``, ``scene_gt.json``, ``scene_gt_info.json``; the
+dataset gets ``camera.json``, ``models/`` and both targets files. ``visib_fract`` and ``bbox_obj``
+follow the BOP toolkit's ``calc_gt_info``: the silhouette of a truncated object is measured on a 3x
+canvas, ``bbox = [xmin, ymin, xmax - xmin, ymax - ymin]``, ``-1``s when nothing is visible.
+
+Distractor masks (not GT) go to the non-BOP folder ``mask_distractor/`` for the test-only oracle.
+Everything is a pure function of ``seed`` (each scene has its own generator seeded by (seed, scene)).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from clon.artifacts import bop
+from clon.errors import ClonError
+
+DEPTH_SCALE = 0.1  # uint16 depth in 0.1 mm: up to 6.5 m
+DEFAULT_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])  # LINEMOD 640x480
+GRAVITY = -9.81
+SETTLE_STEPS = 480  # 2 s at 240 Hz
+
+
+class SynthError(ClonError):
+    pass
+
+
+@dataclass
+class SynthConfig:
+    scenes: int = 2
+    images_per_scene: int = 2
+    seed: int = 0
+    width: int = 640
+    height: int = 480
+    objects_per_scene: tuple[int, int] = (3, 6)  # inclusive range of GT instances per scene
+    distractors: int = 0  # random primitive shapes per scene, not part of the set
+    bin: bool = False
+    elevation_deg: tuple[float, float] = (35.0, 75.0)
+    fill: tuple[float, float] = (0.45, 0.8)  # share of the image width the pile spans
+
+
+@dataclass
+class ModelEntry:
+    obj_id: int
+    mesh: object  # trimesh.Trimesh in mm
+    info: dict
+    path: Path
+
+
+# ----------------------------------------------------------------------------------------------------
+# Models
+# ----------------------------------------------------------------------------------------------------
+
+
+def load_models(models_dir: str | Path) -> list[ModelEntry]:
+    """A BOP ``models/`` folder: ``models_info.json`` + ``obj_XXXXXX.ply`` (mm)."""
+    import trimesh
+
+    models_dir = Path(models_dir)
+    if (models_dir / "models").is_dir() and not (models_dir / "models_info.json").exists():
+        models_dir = models_dir / "models"
+    info_path = models_dir / "models_info.json"
+    infos = bop.parse_models_info(bop.load_json(info_path), info_path)
+    if not infos:
+        raise SynthError(f"{info_path}: lists no objects")
+    out = []
+    for obj_id in sorted(infos):
+        p = models_dir / f"obj_{obj_id:06d}.ply"
+        if not p.is_file():
+            raise SynthError(f"{p}: model file listed in {info_path.name} not found")
+        mesh = trimesh.load(p, force="mesh", process=False)
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise SynthError(f"{p}: not a triangle mesh")
+        out.append(ModelEntry(obj_id, mesh, infos[obj_id], p))
+    return out
+
+
+def models_info_entry(mesh) -> dict:
+    lo, hi = np.asarray(mesh.bounds, np.float64)
+    v = np.unique(np.asarray(mesh.vertices, np.float64), axis=0)
+    if len(v) > 3000:  # the diameter's endpoints lie far out: keep the points farthest from the centre
+        r = np.linalg.norm(v - v.mean(axis=0), axis=1)
+        v = v[np.argsort(-r)[:3000]]
+    d = max((float(np.sqrt(((v[i : i + 500, None] - v[None]) ** 2).sum(-1)).max()) for i in range(0, len(v), 500)),
+            default=0.0)
+    size = hi - lo
+    return {"diameter": float(d), "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
+            "size_x": float(size[0]), "size_y": float(size[1]), "size_z": float(size[2])}
+
+
+def write_models_folder(out_dir: str | Path, meshes: dict[int, object]) -> Path:
+    """Write ``{obj_id: trimesh (mm)}`` as a BOP models folder (PLY + models_info.json), origin at box centre."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    infos = {}
+    for obj_id, mesh in sorted(meshes.items()):
+        m = mesh.copy()
+        m.apply_translation(-np.asarray(m.bounds).mean(axis=0))
+        bop.write_bytes_atomic(out_dir / f"obj_{obj_id:06d}.ply", m.export(file_type="ply", encoding="binary"))
+        infos[str(obj_id)] = models_info_entry(m)
+    bop.write_json_atomic(out_dir / "models_info.json", infos)
+    return out_dir
+
+
+PRIMITIVE_COLOURS = [(220, 30, 30), (30, 180, 40), (40, 70, 230), (240, 200, 20), (200, 40, 200), (30, 200, 210),
+                     (245, 130, 20), (120, 70, 30)]
+
+
+def coloured_primitives(n: int = 4, size_mm: float = 60.0) -> dict[int, object]:
+    """n distinctly coloured, differently shaped solids (box, cylinder, sphere, cone, ...): a known-answer set."""
+    import trimesh
+
+    makers = [
+        lambda s: trimesh.creation.box(extents=(s, 0.7 * s, 0.5 * s)),
+        lambda s: trimesh.creation.cylinder(radius=0.35 * s, height=0.9 * s, sections=24),
+        lambda s: trimesh.creation.icosphere(subdivisions=2, radius=0.45 * s),
+        lambda s: trimesh.creation.cone(radius=0.45 * s, height=0.9 * s, sections=24),
+        lambda s: trimesh.creation.capsule(radius=0.25 * s, height=0.6 * s, count=[12, 12]),
+        lambda s: trimesh.creation.annulus(r_min=0.2 * s, r_max=0.45 * s, height=0.3 * s, sections=24),
+    ]
+    if not 1 <= n <= len(PRIMITIVE_COLOURS):
+        raise SynthError(f"coloured_primitives: n must be in 1..{len(PRIMITIVE_COLOURS)}, got {n}")
+    out = {}
+    for i in range(n):
+        m = makers[i % len(makers)](size_mm * (1.0 + 0.15 * (i // len(makers))))
+        m.visual.vertex_colors = np.array([*PRIMITIVE_COLOURS[i], 255], np.uint8)
+        out[i + 1] = m
+    return out
+
+
+def _distractor_mesh(rng: np.random.Generator, scale_mm: float):
+    import trimesh
+
+    kind = rng.integers(3)
+    s = scale_mm * rng.uniform(0.6, 1.1)
+    if kind == 0:
+        m = trimesh.creation.box(extents=s * rng.uniform(0.3, 1.0, 3))
+    elif kind == 1:
+        m = trimesh.creation.cylinder(radius=0.3 * s, height=s * rng.uniform(0.3, 1.0), sections=16)
+    else:
+        m = trimesh.creation.icosphere(subdivisions=1, radius=0.4 * s)
+    grey = rng.integers(60, 200)
+    m.visual.vertex_colors = np.array([grey, grey, grey, 255], np.uint8)  # dull, so it is clearly not in the set
+    return m
+
+
+# ----------------------------------------------------------------------------------------------------
+# Physics: drop objects onto a plane (metres inside pybullet, mm outside)
+# ----------------------------------------------------------------------------------------------------
+
+
+def drop_poses(meshes: list, rng: np.random.Generator, spread_mm: float, bin_walls: bool = False) -> list[np.ndarray]:
+    """Model->world 4x4 poses (mm, z up) after dropping each mesh (convex hull) onto the plane z = 0."""
+    import pybullet as pb
+
+    cid = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, GRAVITY, physicsClientId=cid)
+        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
+        pb.createMultiBody(0, plane, physicsClientId=cid)
+        if bin_walls:
+            half = spread_mm / 1000.0
+            for cx, cy, hx, hy in ((half, 0, 0.01, half), (-half, 0, 0.01, half), (0, half, half, 0.01), (0, -half, half, 0.01)):
+                wall = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, 0.05], physicsClientId=cid)
+                pb.createMultiBody(0, wall, basePosition=[cx, cy, 0.05], physicsClientId=cid)
+        bodies = []
+        z = 0.0
+        for mesh in meshes:
+            v = np.asarray(mesh.vertices, np.float64) / 1000.0
+            if len(v) > 2000:  # pybullet builds the convex hull itself; a subsample keeps that fast
+                v = v[np.linspace(0, len(v) - 1, 2000).astype(int)]
+            shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=v.tolist(), physicsClientId=cid)
+            r = float(np.linalg.norm(v, axis=1).max())
+            z += 2.2 * r
+            xy = rng.uniform(-0.5, 0.5, 2) * spread_mm / 1000.0
+            q = rng.normal(size=4)
+            q /= np.linalg.norm(q)
+            body = pb.createMultiBody(0.1, shape, basePosition=[xy[0], xy[1], z], baseOrientation=q.tolist(),
+                                      physicsClientId=cid)
+            pb.changeDynamics(body, -1, lateralFriction=0.8, rollingFriction=0.001, spinningFriction=0.001,
+                              linearDamping=0.1, angularDamping=0.1, physicsClientId=cid)
+            bodies.append(body)
+        for _ in range(SETTLE_STEPS + 120 * len(meshes)):
+            pb.stepSimulation(physicsClientId=cid)
+        poses = []
+        for body in bodies:
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=cid)
+            T = np.eye(4)
+            T[:3, :3] = np.asarray(pb.getMatrixFromQuaternion(orn), np.float64).reshape(3, 3)
+            T[:3, 3] = np.asarray(pos) * 1000.0
+            poses.append(T)
+        return poses
+    finally:
+        pb.disconnect(physicsClientId=cid)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Cameras, background
+# ----------------------------------------------------------------------------------------------------
+
+
+def look_at_w2c(cam_pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """World->camera 4x4 (OpenCV: x right, y down, z forward) for a camera at cam_pos looking at target."""
+    z = np.asarray(target, np.float64) - np.asarray(cam_pos, np.float64)
+    z /= np.linalg.norm(z)
+    up = np.asarray(up, np.float64)
+    if abs(float(z @ up)) > 0.999:
+        up = np.array([0.0, 1.0, 0.0])
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z])
+    T[:3, 3] = -T[:3, :3] @ np.asarray(cam_pos, np.float64)
+    return T
+
+
+def sample_camera(rng: np.random.Generator, target: np.ndarray, extent_mm: float, K: np.ndarray,
+                  cfg: SynthConfig) -> np.ndarray:
+    """A camera on the upper hemisphere around ``target`` at a distance where the pile fills ``cfg.fill``."""
+    el = np.deg2rad(rng.uniform(*cfg.elevation_deg))
+    az = rng.uniform(0, 2 * np.pi)
+    dist = K[0, 0] * extent_mm / (rng.uniform(*cfg.fill) * cfg.width)
+    pos = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return look_at_w2c(pos, target + rng.normal(0, 0.05 * extent_mm, 3))
+
+
+def background_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """A random procedural texture (checker, stripes or blotches) with muted colours: uint8 [size,size,3]."""
+    import cv2
+
+    base = rng.integers(40, 200, 3)
+    alt = np.clip(base + rng.integers(-60, 60, 3), 0, 255)
+    yy, xx = np.mgrid[0:size, 0:size]
+    kind = rng.integers(3)
+    if kind == 0:
+        p = rng.integers(8, 40)
+        sel = ((xx // p + yy // p) % 2).astype(bool)
+    elif kind == 1:
+        p = rng.integers(6, 30)
+        ang = rng.uniform(0, np.pi)
+        sel = (((xx * np.cos(ang) + yy * np.sin(ang)) // p) % 2).astype(bool)
+    else:
+        noise = cv2.GaussianBlur(rng.normal(size=(size, size)).astype(np.float32), (0, 0), rng.uniform(4, 12))
+        sel = noise > 0
+    tex = np.where(sel[..., None], base, alt).astype(np.float32)
+    tex += rng.normal(0, 6, tex.shape)
+    return np.clip(tex, 0, 255).astype(np.uint8)
+
+
+def textured_plane(rng: np.random.Generator, half_mm: float, repeats: float = 4.0):
+    import trimesh
+    from PIL import Image
+
+    h = half_mm
+    v = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float64)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = np.array([[0, 0], [repeats, 0], [repeats, repeats], [0, repeats]], np.float64)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(background_texture(rng)))
+    return mesh
+
+
+def bin_meshes(spread_mm: float, rng: np.random.Generator) -> list:
+    import trimesh
+
+    out = []
+    half = spread_mm
+    colour = np.array([*rng.integers(60, 160, 3), 255], np.uint8)
+    for cx, cy, hx, hy in ((half, 0, 10, half), (-half, 0, 10, half), (0, half, half, 10), (0, -half, half, 10)):
+        m = trimesh.creation.box(extents=(2 * hx, 2 * hy, 100.0))
+        m.apply_translation((cx, cy, 50.0))
+        m.visual.vertex_colors = colour
+        out.append(m)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# GT info (BOP calc_gt_info semantics)
+# ----------------------------------------------------------------------------------------------------
+
+
+def bop_bbox(mask: np.ndarray, offset=(0, 0)) -> list[int]:
+    """BOP ``calc_2d_bbox``: [xmin, ymin, xmax - xmin, ymax - ymin] (unclipped), [-1]*4 when empty."""
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return [-1, -1, -1, -1]
+    xs = xs - offset[0]
+    ys = ys - offset[1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+
+
+def touches_border(mask: np.ndarray) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+# ----------------------------------------------------------------------------------------------------
+# The generator
+# ----------------------------------------------------------------------------------------------------
+
+
+def _png(img: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise SynthError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _pose4(R, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def scale_K(K: np.ndarray, width: int, height: int, ref=(640, 480)) -> np.ndarray:
+    K = np.asarray(K, np.float64).copy()
+    K[0] *= width / ref[0]
+    K[1] *= height / ref[1]
+    return K
+
+
+def _close_renderers(renderers) -> None:
+    """Close several live renderers. With pyrender's EGL platform they share one EGL display and the first
+    close terminates it, so a later close fails on make_current; its resources are already gone then."""
+    for i, r in enumerate(renderers):
+        try:
+            r.close()
+        except Exception:
+            if i == 0:
+                raise
+
+
+def synthesize(models_dir: str | Path, out_dir: str | Path, cfg: SynthConfig, progress: bool = True) -> Path:
+    """Render ``cfg.scenes`` x ``cfg.images_per_scene`` images of ``models_dir``'s objects into ``out_dir``."""
+    from tqdm import tqdm
+
+    from clon.onboarding.render import SceneRenderer
+
+    models = load_models(models_dir)
+    out_dir = Path(out_dir)
+    if cfg.scenes < 1 or cfg.images_per_scene < 1:
+        raise SynthError(f"--scenes and --images-per-scene must be >= 1, got {cfg.scenes} and {cfg.images_per_scene}")
+    lo, hi = cfg.objects_per_scene
+    if not 1 <= lo <= hi:
+        raise SynthError(f"objects per scene: expected 1 <= min <= max, got {cfg.objects_per_scene}")
+    W, H = cfg.width, cfg.height
+    K = scale_K(DEFAULT_K, W, H)
+    K_big = K.copy()
+    K_big[0, 2] += W
+    K_big[1, 2] += H
+    ren = SceneRenderer(W, H, K)
+    ren_big = None  # 3x canvas for truncated silhouettes, created on first need
+    diam = float(np.median([m.info["diameter"] for m in models]))
+
+    # dataset-level files first (the scenes below only add folders)
+    mdir = out_dir / "models"
+    mdir.mkdir(parents=True, exist_ok=True)
+    for m in models:
+        shutil.copyfile(m.path, mdir / m.path.name)
+    bop.write_json_atomic(mdir / "models_info.json", {str(m.obj_id): m.info for m in models})
+    bop.write_json_atomic(out_dir / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
+                                                     "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": H, "width": W})
+    targets19, targets24 = [], []
+    bar = tqdm(total=cfg.scenes * cfg.images_per_scene, desc="synth", unit="img", disable=not progress)
+    try:
+        for scene_id in range(1, cfg.scenes + 1):
+            rng = np.random.default_rng([cfg.seed, scene_id])
+            n = int(rng.integers(lo, hi + 1))
+            picks = [models[i] for i in rng.integers(0, len(models), n)]
+            distractors = [_distractor_mesh(rng, diam) for _ in range(cfg.distractors)]
+            all_meshes = [p.mesh for p in picks] + distractors
+            spread = diam * max(1.0, 0.6 * np.sqrt(len(all_meshes)))
+            m2w = drop_poses(all_meshes, rng, spread, cfg.bin)
+            centres = np.array([T[:3, 3] for T in m2w])
+            target = centres.mean(axis=0)
+            extent = float(np.ptp(centres[:, :2], axis=0).max()) + diam
+            plane = textured_plane(rng, half_mm=20 * extent)
+            scenery = [plane] + (bin_meshes(spread, rng) if cfg.bin else [])
+
+            sdir = out_dir / "test" / f"{scene_id:06d}"
+            cams, gts = {}, {}
+            for im_id in range(cfg.images_per_scene):
+                w2c = sample_camera(rng, target, extent, K, cfg)
+                ambient = float(rng.uniform(0.2, 0.6))
+                light = float(rng.uniform(1.5, 4.5))
+                posed = [(mesh, w2c @ T) for mesh, T in zip(all_meshes, m2w)]
+                posed_bg = [(mesh, w2c) for mesh in scenery]
+                # clip planes from the objects (the plane is huge): generous far plane for the ground
+                ren.znear = 10.0
+                ren.zfar = float(np.linalg.norm(w2c[:3, 3] - 0) + 60 * extent)
+                res = ren.render(posed + posed_bg, ambient=ambient, light_intensity=light)
+                sil = ren.silhouette_depths(posed[: len(picks)], ren.znear, ren.zfar) > 0 if picks else np.zeros((0, H, W), bool)
+                depth_u16 = np.clip(np.round(res.depth_mm / DEPTH_SCALE), 0, 65535).astype(np.uint16)
+                files = {f"rgb/{im_id:06d}.png": _png(res.rgb[:, :, ::-1]), f"depth/{im_id:06d}.png": _png(depth_u16)}
+                im_gts = []
+                counts: dict[int, int] = {}
+                for gi, (pick, (_, pose)) in enumerate(zip(picks, posed)):
+                    full = sil[gi]
+                    visib = res.instance == gi
+                    px_all = int(full.sum())
+                    offset = (0, 0)
+                    full_for_box = full
+                    if touches_border(full):
+                        if ren_big is None:
+                            ren_big = SceneRenderer(3 * W, 3 * H, K_big, znear=ren.znear, zfar=ren.zfar)
+                        ren_big.znear, ren_big.zfar = ren.znear, ren.zfar
+                        full_for_box = ren_big.silhouette_depths([posed[gi]], ren.znear, ren.zfar)[0] > 0
+                        px_all = int(full_for_box.sum())
+                        offset = (W, H)
+                    px_vis = int(visib.sum())
+                    vf = px_vis / px_all if px_all > 0 else 0.0
+                    g = bop.GtInstance(
+                        obj_id=pick.obj_id, R=pose[:3, :3], t_mm=pose[:3, 3],
+                        bbox_obj=bop_bbox(full_for_box, offset) if px_vis > 0 else [-1, -1, -1, -1],
+                        bbox_visib=bop_bbox(visib), px_count_all=px_all,
+                        px_count_valid=int((res.depth_mm[full] > 0).sum()), px_count_visib=px_vis,
+                        visib_fract=float(vf),
+                    )
+                    im_gts.append(g)
+                    files[f"mask/{im_id:06d}_{gi:06d}.png"] = _png(full.astype(np.uint8) * 255)
+                    files[f"mask_visib/{im_id:06d}_{gi:06d}.png"] = _png(visib.astype(np.uint8) * 255)
+                    if vf >= bop.IGNORE_VISIB_FRACT:
+                        counts[pick.obj_id] = counts.get(pick.obj_id, 0) + 1
+                for di in range(len(distractors)):
+                    dm = res.instance == len(picks) + di
+                    files[f"mask_distractor/{im_id:06d}_{di:06d}.png"] = _png(dm.astype(np.uint8) * 255)
+                for rel, data in files.items():
+                    bop.write_bytes_atomic(sdir / rel, data)
+                cams[im_id] = bop.CameraInfo(K=K, depth_scale=DEPTH_SCALE, R_w2c=w2c[:3, :3], t_w2c_mm=w2c[:3, 3])
+                gts[im_id] = im_gts
+                targets19 += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": scene_id} for o, c in sorted(counts.items())]
+                targets24.append({"im_id": im_id, "scene_id": scene_id})
+                bar.update(1)
+            gt_json, info_json = bop.dump_scene_gt(gts)
+            bop.write_json_atomic(sdir / "scene_camera.json", bop.dump_scene_camera(cams))
+            bop.write_json_atomic(sdir / "scene_gt.json", gt_json)
+            bop.write_json_atomic(sdir / "scene_gt_info.json", info_json)
+    finally:
+        bar.close()
+        _close_renderers([r for r in (ren_big, ren) if r is not None])
+    bop.write_json_atomic(out_dir / "test_targets_bop19.json", targets19)
+    bop.write_json_atomic(out_dir / "test_targets_bop24.json", targets24)
+    return out_dir
+
+
+def load_distractor_masks(ds: bop.BopDataset, scene_id: int, im_id: int) -> list[np.ndarray]:
+    """The non-GT distractor masks ``clon synth`` stores beside the BOP files (empty list if none)."""
+    import cv2
+
+    d = ds.scene_dir(scene_id) / "mask_distractor"
+    out = []
+    for p in sorted(d.glob(f"{im_id:06d}_*.png")) if d.is_dir() else []:
+        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise bop.BopFormatError(f"{p}: cannot be decoded as a mask image")
+        out.append(m > 127)
+    return out
+

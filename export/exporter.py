@@ -1,0 +1,70 @@
+"""``clon export``: models -> ONNX graphs -> parity check -> precomputation -> one bundle."""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from clon.artifacts.object_set import load_object_set
+
+RANDOM_WARNING = "RANDOM WEIGHTS: this bundle's detections mean nothing; its timings are real."
+
+
+@dataclass
+class ExportOptions:
+    sam3: str | None = None  # hub id or local dir
+    dinov3: str | None = None
+    random: str | None = None  # "tiny" | "full" | None (real weights)
+    precision: str = "fp32"
+    parity_tolerance: float | None = 1e-4  # None skips the check
+    workdir: str | None = None
+    seed: int = 0
+
+
+def _step(msg: str) -> float:
+    print(f"[clon export] {msg}", file=sys.stderr, flush=True)
+    return time.perf_counter()
+
+
+def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: ExportOptions) -> Path:
+    from clon.export.models import get_dinov3, get_sam3
+    from clon.export.onnx_export import export_all, preprocessing_metadata
+    from clon.export.pack import pack_bundle
+    from clon.export.parity import run_parity
+
+    t0 = _step(f"reading object set {object_set_dir}")
+    object_set = load_object_set(object_set_dir)  # fail fast on a bad set, before loading models
+    if opts.random:
+        _step(f"building {opts.random} random-weight SAM 3 and DINOv3 ({RANDOM_WARNING})")
+    sam3 = get_sam3(opts.sam3, opts.random, opts.seed)
+    dinov3 = get_dinov3(opts.dinov3, opts.random, opts.seed)
+    with tempfile.TemporaryDirectory(prefix="clon-export-", dir=opts.workdir) as tmp:
+        graph_dir = Path(opts.workdir) / "graphs" if opts.workdir else Path(tmp)
+        t = _step(f"exporting ONNX graphs ({opts.precision}) to {graph_dir}")
+        exported = export_all(sam3, dinov3, graph_dir, precision=opts.precision)
+        _step(f"exported {', '.join(exported.graphs)} in {time.perf_counter() - t:.1f} s")
+        parity = {}
+        if opts.parity_tolerance is not None:
+            t = _step("parity: onnxruntime vs transformers on the same inputs")
+            parity = run_parity(sam3, dinov3, exported, tolerance=opts.parity_tolerance, precision=opts.precision)
+            worst = max((e for g in parity.values() for e in g.values()), default=0.0)
+            _step(f"parity ok (max abs err {worst:.2e}) in {time.perf_counter() - t:.1f} s")
+        del sam3.model, dinov3.model  # free torch memory before precomputation
+        t = _step("precomputing prompt embeddings, template descriptors, cue weights; writing bundle")
+        path = pack_bundle(
+            object_set,
+            exported.graphs,
+            out_path,
+            model_info={"sam3": sam3.info, "dinov3": dinov3.info},
+            tokenizer=exported.tokenizer,
+            preprocessing=preprocessing_metadata(sam3, dinov3),
+            precision=opts.precision,
+            parity=parity,
+        )
+        _step(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s total")
+    if opts.random:
+        _step(RANDOM_WARNING)
+    return path

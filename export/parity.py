@@ -1,0 +1,163 @@
+"""Parity: every exported graph in onnxruntime against transformers on the same inputs.
+
+The SAM 3 split graphs are checked against ``Sam3Model.forward`` itself (boxes, logits, presence and
+the mask head over all queries), on a padded batch of prompts of different lengths, so the wrappers'
+deviations (chunked attention, shared first layer, split mask head) are covered too. An error counts
+relative to the output's range (max - min of the reference); export fails above the tolerance.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from clon.errors import ClonError
+
+from .models import unwrap
+from .quantize import PRECISION_TOLERANCE, check_precision
+
+PARITY_PHRASES = (
+    "object",
+    "small object",
+    "red metal screw with hex head",
+    "a",
+    "blue plastic cup",
+    " ".join(["long"] * 40),  # longer than 32 tokens: exercises truncation
+)
+
+
+class ParityError(ClonError):
+    """An exported graph that does not reproduce the torch model within tolerance."""
+
+
+def max_abs_err(ref: np.ndarray, got: np.ndarray) -> float:
+    ref, got = np.asarray(ref, np.float64), np.asarray(got, np.float64)
+    if ref.shape != got.shape:
+        raise ParityError(f"shape mismatch: torch {ref.shape} vs onnxruntime {got.shape}")
+    return float(np.max(np.abs(ref - got))) if ref.size else 0.0
+
+
+def output_range(ref: np.ndarray) -> float:
+    ref = np.asarray(ref, np.float64)
+    if not ref.size:
+        return 1.0
+    return max(float(ref.max() - ref.min()), 1e-3 * float(np.abs(ref).max()), 1e-12)
+
+
+def effective_tolerance(tolerance: float, precision: str) -> float:
+    check_precision(precision)
+    return tolerance if precision == "fp32" else max(tolerance, PRECISION_TOLERANCE[precision])
+
+
+def check(report: dict, tolerance: float, ranges: dict) -> None:
+    bad = [
+        f"{g}.{o}: max abs err {e:.3g} > {tolerance:g} x range {ranges[g][o]:.3g}"
+        for g, outs in report.items() for o, e in outs.items() if e > tolerance * ranges[g][o]
+    ]
+    if bad:
+        raise ParityError("onnxruntime does not match transformers: " + "; ".join(bad))
+
+
+def _session(path: Path, session_options=None):
+    from clon.runtime.sessions import make_session
+
+    return make_session(Path(path), session_options)
+
+
+def sam3_parity(sam3, graphs: dict[str, Path], tokenizer, phrases=PARITY_PHRASES, session_options=None, seed: int = 0):
+    """Return (report {graph: {output: err}}, ranges) for the four SAM 3 graphs."""
+    import torch
+    from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
+
+    from .sam3_onnx import Sam3DecoderGraph, Sam3VisionGraph
+
+    model = unwrap(sam3).eval()
+    tok = tokenizer if tokenizer is not None else sam3.tokenizer
+    size = int(model.config.vision_config.backbone_config.image_size)
+    gen = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size] / size
+    img = np.stack([np.sin(6 * xx + c) * np.cos(4 * yy - c) for c in range(3)])  # smooth content + noise
+    pixels = np.clip(img + 0.2 * gen.standard_normal(img.shape), -1, 1)[None].astype(np.float32)
+    enc = tok.encode_batch(list(phrases))
+    ids = np.array([e.ids for e in enc], np.int64)
+    mask = np.array([e.attention_mask for e in enc], np.int64)
+    p = len(phrases)
+    report, ranges = {}, {}
+
+    def add(graph, name, ref, got):
+        report.setdefault(graph, {})[name] = max_abs_err(ref, got)
+        ranges.setdefault(graph, {})[name] = output_range(ref)
+
+    with torch.no_grad():
+        vis_t = [t.numpy() for t in Sam3VisionGraph(model)(torch.from_numpy(pixels))]
+        vis_o = _session(graphs["sam3_vision"], session_options).run(None, {"pixel_values": pixels})
+        for n, r, g in zip(("fpn_0", "fpn_1", "fpn_2", "pos_2"), vis_t, vis_o):
+            add("sam3_vision", n, r, g)
+
+        text_t = model.text_projection(model.text_encoder(input_ids=torch.from_numpy(ids),
+                                                          attention_mask=torch.from_numpy(mask)).last_hidden_state)
+        text_t = text_t.numpy()
+        (text_o,) = _session(graphs["sam3_text"], session_options).run(None, {"input_ids": ids, "attention_mask": mask})
+        add("sam3_text", "text_features", text_t, text_o)
+
+        # reference: the stock forward on the torch vision features of this image, broadcast over prompts
+        fpn = tuple(torch.from_numpy(v).expand(p, -1, -1, -1) for v in vis_t[:3])
+        vis_embeds = Sam3VisionEncoderOutput(
+            fpn_hidden_states=fpn + (fpn[-1],), fpn_position_encoding=(fpn[0], fpn[1], torch.from_numpy(vis_t[3]).expand(p, -1, -1, -1), fpn[-1])
+        )
+        ref = model(vision_embeds=vis_embeds, input_ids=torch.from_numpy(ids), attention_mask=torch.from_numpy(mask))
+        dec_in = {"fpn_2": vis_t[2], "pos_2": vis_t[3], "text_features": text_t, "text_mask": mask}
+        boxes, logits, presence, queries, memory = _session(graphs["sam3_decoder"], session_options).run(None, dec_in)
+        add("sam3_decoder", "pred_boxes", ref.pred_boxes.numpy(), boxes)
+        add("sam3_decoder", "pred_logits", ref.pred_logits.numpy(), logits)
+        add("sam3_decoder", "presence_logits", ref.presence_logits.numpy(), presence)
+        q_t, mem_t = Sam3DecoderGraph(model)(*(torch.from_numpy(dec_in[k]) for k in dec_in))[3:]
+        add("sam3_decoder", "queries", q_t.numpy(), queries)
+        add("sam3_decoder", "memory", mem_t.numpy(), memory)
+
+        mask_in = {"fpn_0": vis_t[0], "fpn_1": vis_t[1], "memory": mem_t.numpy(), "text_features": text_t,
+                   "text_mask": mask, "queries": q_t.numpy()}
+        (masks,) = _session(graphs["sam3_mask"], session_options).run(None, mask_in)
+        add("sam3_mask", "pred_masks", ref.pred_masks.numpy(), masks)
+    return report, ranges
+
+
+def dinov3_parity(dinov3, graph: Path, batch: int = 3, session_options=None, seed: int = 0):
+    import torch
+
+    from .dinov3_onnx import Dinov3Graph, example_crops
+
+    model = unwrap(dinov3).eval()
+    crops = example_crops(batch, seed + 1)
+    with torch.no_grad():
+        cls_t, patch_t = (t.numpy() for t in Dinov3Graph(model)(crops))
+    cls_o, patch_o = _session(graph, session_options).run(None, {"pixel_values": crops.numpy()})
+    report = {"dinov3": {"cls_token": max_abs_err(cls_t, cls_o), "patch_tokens": max_abs_err(patch_t, patch_o)}}
+    ranges = {"dinov3": {"cls_token": output_range(cls_t), "patch_tokens": output_range(patch_t)}}
+    return report, ranges
+
+
+def run_parity(sam3, dinov3, exported, tolerance: float = 1e-4, precision: str | None = None,
+               session_options=None, phrases=PARITY_PHRASES) -> dict:
+    """Parity of every graph in ``exported`` (``ExportedGraphs``); raises ``ParityError`` above tolerance.
+
+    Returns {graph: {output: max_abs_err}} for the manifest. fp16/int8 graphs are held to their
+    precision's own bound (see ``quantize.PRECISION_TOLERANCE``).
+    """
+    precision = precision or getattr(exported, "precision", "fp32")
+    graphs = exported.graphs if hasattr(exported, "graphs") else dict(exported)
+    tokenizer = getattr(exported, "tokenizer", None)
+    if tokenizer is not None and not hasattr(tokenizer, "encode_batch"):
+        tokenizer = None  # a path: the loaded tokenizer is the same object
+    report, ranges = {}, {}
+    if "sam3_vision" in graphs:
+        r, g = sam3_parity(sam3, graphs, tokenizer, phrases, session_options)
+        report.update(r)
+        ranges.update(g)
+    if "dinov3" in graphs:
+        r, g = dinov3_parity(dinov3, graphs["dinov3"], session_options=session_options)
+        report.update(r)
+        ranges.update(g)
+    check(report, effective_tolerance(tolerance, precision), ranges)
+    return report

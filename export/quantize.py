@@ -1,0 +1,90 @@
+"""Precision options for exported graphs: fp32 (as exported), fp16 (weights + compute, fp32 I/O) and
+int8 dynamic quantisation of MatMul/Gemm weights (CPU; ~4x smaller, faster on ViT-style graphs)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from clon.errors import ClonError
+
+PRECISIONS = ("fp32", "fp16", "int8")
+# Parity tolerance (relative to each output's range) used for each precision when the caller asks for
+# the fp32 default: fp16/int8 cannot reach 1e-4, so their bound is the precision's own.
+PRECISION_TOLERANCE = {"fp32": 1e-4, "fp16": 2e-2, "int8": 0.25}
+_BIG = 1 << 30
+
+
+class PrecisionError(ClonError):
+    """An unknown precision or a graph that cannot be converted to it."""
+
+
+def check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        raise PrecisionError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return precision
+
+
+def _data_bytes(path: Path) -> int:
+    data = path.with_name(path.name + ".data")
+    return path.stat().st_size + (data.stat().st_size if data.exists() else 0)
+
+
+def _outputs_not_initializers(model):
+    """Constant outputs (e.g. the shape-only position encoding) come straight from an initializer; the
+    fp16 converter would then define the name twice. Route them through an Identity node."""
+    import onnx
+
+    outs = {o.name for o in model.graph.output}
+    for init in model.graph.initializer:
+        if init.name in outs:
+            const = init.name + "__const"
+            model.graph.node.append(onnx.helper.make_node("Identity", [const], [init.name]))
+            init.name = const
+    return model
+
+
+def convert_graph(src: Path, dst: Path, precision: str) -> Path:
+    """Write ``src`` converted to ``precision`` at ``dst`` (atomically); fp32 is a no-op returning ``src``."""
+    import onnx
+
+    check_precision(precision)
+    src, dst = Path(src), Path(dst)
+    if precision == "fp32":
+        return src
+    external = _data_bytes(src) > _BIG
+    stage = dst.parent / f".{dst.name}.staging"  # final file names inside, so external-data links stay valid
+    stage.mkdir(parents=True, exist_ok=True)
+    tmp = stage / dst.name
+    try:
+        if precision == "fp16":
+            from onnxruntime.transformers.float16 import convert_float_to_float16
+
+            model = _outputs_not_initializers(onnx.load(str(src)))
+            # keep_io_types: callers feed and read fp32; Resize/range ops stay fp32 (ORT CPU lacks fp16 kernels)
+            model16 = convert_float_to_float16(model, keep_io_types=True, disable_shape_infer=True,
+                                               op_block_list=["Resize", "Range", "RandomNormalLike"])
+            onnx.save(model16, str(tmp), save_as_external_data=external, location=dst.name + ".data")
+        else:
+            from onnxruntime.quantization import QuantType, quantize_dynamic
+
+            quantize_dynamic(str(src), str(tmp), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
+                             use_external_data_format=external)
+    except PrecisionError:
+        raise
+    except Exception as exc:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise PrecisionError(f"{src.name}: conversion to {precision} failed ({type(exc).__name__}: {exc})") from exc
+    # keep the clon.* metadata of the source (preprocessing constants) on the converted graph
+    m_src = onnx.load(str(src), load_external_data=False)
+    m_dst = onnx.load(str(tmp), load_external_data=False)
+    have = {p.key for p in m_dst.metadata_props}
+    for p in m_src.metadata_props:
+        if p.key not in have:
+            m_dst.metadata_props.add(key=p.key, value=p.value)
+    m_dst.metadata_props.add(key="clon.precision", value=precision)
+    onnx.save(m_dst, str(tmp))
+    for f in sorted(stage.iterdir(), key=lambda f: f.suffix == ".onnx"):  # data first, graph last
+        f.replace(dst.parent / f.name)
+    stage.rmdir()
+    return dst

@@ -1,0 +1,310 @@
+"""SAM 3 -> four ONNX graphs: vision (once per image), text (once per phrase), decoder (batched over
+prompts) and mask head (only for prompts/queries that survive the score threshold).
+
+The wrappers re-use the transformers submodules and reproduce ``Sam3Model.forward`` for text prompts;
+two deliberate deviations keep the per-prompt cost down, both exact up to float rounding:
+
+* the text-conditioned DETR encoder's self-attention is computed in query chunks (peak memory
+  [P, heads, chunk, g^2] instead of [P, heads, g^2, g^2]) and, for the first layer, once for the
+  image (it does not depend on the prompt yet) and then broadcast over the P prompts;
+* the mask head (prompt cross-attention, pixel decoder, instance projection, query dot product) is its
+  own graph, run for the kept queries only; the semantic-seg head is not exported (unused).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from clon.errors import ClonError
+
+from .models import SAM3_MEAN, SAM3_STD, TEXT_LEN
+
+OPSET = 18
+EXTERNAL_DATA_BYTES = 1 << 30  # params above ~1 GB go to a .data file (the protobuf limit is 2 GB)
+DEFAULT_ATTN_CHUNK = 1024
+
+SAM3_GRAPHS = ("sam3_vision", "sam3_text", "sam3_decoder", "sam3_mask")
+VISION_OUTPUTS = ("fpn_0", "fpn_1", "fpn_2", "pos_2")
+TEXT_INPUTS = ("input_ids", "attention_mask")
+TEXT_OUTPUTS = ("text_features",)
+DECODER_INPUTS = ("fpn_2", "pos_2", "text_features", "text_mask")
+DECODER_OUTPUTS = ("pred_boxes", "pred_logits", "presence_logits", "queries", "memory")
+MASK_INPUTS = ("fpn_0", "fpn_1", "memory", "text_features", "text_mask", "queries")
+MASK_OUTPUTS = ("pred_masks",)
+
+
+class ExportError(ClonError):
+    """A graph that failed to export or to reproduce the torch model."""
+
+
+# ------------------------------------------------------------------------------------ attention
+def _additive_mask(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """[B, L] valid mask -> [B, 1, 1, L] additive bias (0 valid, dtype-min padding), as transformers' eager."""
+    valid = mask.to(torch.bool)[:, None, None, :]
+    return torch.zeros(valid.shape, dtype=dtype).masked_fill(~valid, torch.finfo(dtype).min)
+
+
+def lean_attention(attn, query, key, value, bias=None, chunk: int | None = None) -> torch.Tensor:
+    """``Sam3Attention.forward`` with the score matrix built ``chunk`` query rows at a time.
+
+    Softmax is per query row, so chunking over queries is exact; the exported graph then never holds
+    more than [B, heads, chunk, Lk] scores at once.
+    """
+    b, lq, _ = query.shape
+    lk = key.shape[1]
+    h, d = attn.num_attention_heads, attn.head_dim
+    q = attn.q_proj(query).view(b, lq, h, d).transpose(1, 2)
+    k = attn.k_proj(key).view(b, lk, h, d).transpose(1, 2)
+    v = attn.v_proj(value).view(b, lk, h, d).transpose(1, 2)
+    kt = k.transpose(2, 3)
+    step = lq if not chunk or chunk >= lq else chunk
+    outs = []
+    for s in range(0, lq, step):
+        w = torch.matmul(q[:, :, s : s + step], kt) * attn.scaling
+        if bias is not None:
+            w = w + bias
+        outs.append(torch.matmul(torch.softmax(w, dim=-1), v))
+    out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
+    out = out.transpose(1, 2).reshape(b, lq, h * d)
+    return attn.o_proj(out)
+
+
+# ------------------------------------------------------------------------------------- wrappers
+class Sam3VisionGraph(nn.Module):
+    """pixels [1,3,S,S] -> FPN levels 0-2 (4g, 2g, g) and the sine position encoding of level 2."""
+
+    def __init__(self, sam3):
+        super().__init__()
+        self.vision = sam3.vision_encoder
+
+    def forward(self, pixel_values):
+        out = self.vision(pixel_values)
+        fpn, pos = out.fpn_hidden_states, out.fpn_position_encoding
+        return fpn[0], fpn[1], fpn[2], pos[2]
+
+
+class Sam3TextGraph(nn.Module):
+    """CLIP ids/mask [P,32] -> text_projection(last_hidden_state) [P,32,256] (the detector's prompt tokens)."""
+
+    def __init__(self, sam3):
+        super().__init__()
+        self.text = sam3.text_encoder
+        self.proj = sam3.text_projection
+
+    def forward(self, input_ids, attention_mask):
+        hidden = self.text(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
+        return self.proj(hidden)
+
+
+class Sam3DecoderGraph(nn.Module):
+    """One image's level-2 features (batch 1) + P prompts -> boxes, logits, presence, queries, memory."""
+
+    def __init__(self, sam3, attn_chunk: int | None = DEFAULT_ATTN_CHUNK):
+        super().__init__()
+        self.encoder = sam3.detr_encoder
+        self.decoder = sam3.detr_decoder
+        self.scoring = sam3.dot_product_scoring
+        self.attn_chunk = attn_chunk
+
+    def _encode(self, fpn_2, pos_2, text_features, text_mask):
+        """Text-conditioned DETR encoder (``Sam3DetrEncoder`` + layers), prompt-independent work done once."""
+        p = text_features.shape[0]
+        vision = fpn_2.flatten(2).transpose(1, 2)  # [1, g^2, C]
+        pos = pos_2.flatten(2).transpose(1, 2)
+        bias = _additive_mask(text_mask, text_features.dtype)
+        hidden = vision
+        for i, layer in enumerate(self.encoder.layers):
+            residual = hidden
+            x = layer.layer_norm1(hidden)
+            xp = x + pos
+            x = lean_attention(layer.self_attn, xp, xp, x, chunk=self.attn_chunk)
+            hidden = x + residual
+            if i == 0:  # up to here nothing depended on the prompt: broadcast now
+                hidden = hidden.expand(p, -1, -1)
+            residual = hidden
+            x = layer.layer_norm2(hidden)
+            x = lean_attention(layer.cross_attn, x, text_features, text_features, bias=bias)
+            hidden = x + residual
+            residual = hidden
+            hidden = layer.mlp(layer.layer_norm3(hidden)) + residual
+        return hidden, pos.expand(p, -1, -1)
+
+    def forward(self, fpn_2, pos_2, text_features, text_mask):
+        mask_bool = text_mask.to(torch.bool)
+        memory, pos = self._encode(fpn_2, pos_2, text_features, text_mask)
+        g_h, g_w = fpn_2.shape[-2], fpn_2.shape[-1]
+        spatial_shapes = torch.tensor([[g_h, g_w]], dtype=torch.long)
+        dec = self.decoder(
+            vision_features=memory,
+            text_features=text_features,
+            vision_pos_encoding=pos,
+            text_mask=mask_bool,
+            spatial_shapes=spatial_shapes,
+        )
+        inter = dec.intermediate_hidden_states[-1:]  # last layer only: what Sam3Model.forward returns
+        offsets = self.decoder.box_head(inter)
+        ref = dec.reference_boxes[-1:]
+        boxes = (_inverse_sigmoid(ref) + offsets).sigmoid()
+        cx, cy, w, h = boxes.unbind(-1)
+        boxes_xyxy = torch.stack([cx - 0.5 * w, cy - 0.5 * h, cx + 0.5 * w, cy + 0.5 * h], dim=-1)[0]
+        logits = self.scoring(decoder_hidden_states=inter, text_features=text_features, text_mask=mask_bool)
+        logits = logits[0].squeeze(-1)
+        presence = dec.presence_logits[-1]
+        return boxes_xyxy, logits, presence, inter[0], memory
+
+
+def _inverse_sigmoid(x, eps: float = 1e-3):
+    x = x.clamp(min=0, max=1)
+    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
+
+
+class Sam3MaskGraph(nn.Module):
+    """Mask head for M prompts x K queries: prompt cross-attn on the memory, pixel decoder, dot product.
+
+    fpn_0/fpn_1 are the image's (batch 1, broadcast); memory/text/queries are per selected prompt.
+    """
+
+    def __init__(self, sam3):
+        super().__init__()
+        self.head = sam3.mask_decoder
+
+    def forward(self, fpn_0, fpn_1, memory, text_features, text_mask, queries):
+        head = self.head
+        bias = _additive_mask(text_mask, text_features.dtype)
+        normed = head.prompt_cross_attn_norm(memory)
+        memory = memory + lean_attention(head.prompt_cross_attn, normed, text_features, text_features, bias=bias)
+        m, _, c = memory.shape
+        g_h, g_w = fpn_1.shape[-2] // 2, fpn_1.shape[-1] // 2
+        coarse = memory[:, : g_h * g_w].transpose(1, 2).reshape(m, c, g_h, g_w)
+        pixel = head.pixel_decoder([fpn_0, fpn_1, coarse])  # broadcasting adds the batch-1 skips
+        inst = head.instance_projection(pixel)
+        emb = head.mask_embedder(queries)
+        return torch.einsum("bqc,bchw->bqhw", emb, inst)
+
+
+# --------------------------------------------------------------------------------------- export
+def sam3_preprocessing(sam3) -> dict:
+    size = int(sam3.config.vision_config.backbone_config.image_size)
+    return {"size": size, "mean": list(SAM3_MEAN), "std": list(SAM3_STD), "resize": "squash-bilinear-antialias"}
+
+
+def _metadata(name: str, extra: dict) -> dict[str, str]:
+    return {"clon.graph": name, **{f"clon.{k}": json.dumps(v) for k, v in extra.items()}}
+
+
+def export_graph(module, args, path: Path, input_names, output_names, dynamic_shapes, metadata: dict,
+                 external: bool | None = None) -> Path:
+    """Dynamo-export ``module`` at opset 18; external data only above ~1 GB of parameters."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n_bytes = sum(p.numel() * p.element_size() for p in module.parameters())
+    if external is None:
+        external = n_bytes > EXTERNAL_DATA_BYTES
+    import warnings
+
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            prog = torch.onnx.export(
+                module, tuple(args), None, dynamo=True, opset_version=OPSET, input_names=list(input_names),
+                output_names=list(output_names), dynamic_shapes=dynamic_shapes, external_data=external,
+                verbose=False,
+            )
+        except Exception as exc:  # exporter failures are many types; name the graph
+            raise ExportError(f"{path.name}: ONNX export failed ({type(exc).__name__}: {str(exc)[:300]})") from exc
+    prog.model.metadata_props.update(metadata)
+    tmp = path.with_name(path.name + ".tmp")
+    prog.save(str(tmp), external_data=external)
+    if external:
+        data_tmp = Path(str(tmp) + ".data")
+        if data_tmp.exists():  # the graph refers to its data file by name: re-point it, then rename both
+            import onnx
+
+            m = onnx.load(str(tmp), load_external_data=False)
+            for t in _all_tensors(m):
+                for e in t.external_data:
+                    if e.key == "location" and e.value == data_tmp.name:
+                        e.value = path.name + ".data"
+            onnx.save(m, str(tmp))
+            data_tmp.replace(path.with_name(path.name + ".data"))
+    tmp.replace(path)
+    return path
+
+
+def _all_tensors(model):
+    yield from model.graph.initializer
+    for node in model.graph.node:
+        for a in node.attribute:
+            if a.HasField("t"):
+                yield a.t
+
+
+def example_inputs(sam3, num_prompts: int = 2, num_queries: int = 3):
+    """Deterministic example tensors for export and parity (shapes from the config)."""
+    c = sam3.config
+    size = int(c.vision_config.backbone_config.image_size)
+    g = size // int(c.vision_config.backbone_config.patch_size)
+    d = int(c.detr_encoder_config.hidden_size)
+    gen = torch.Generator().manual_seed(0)
+    pixels = torch.rand(1, 3, size, size, generator=gen) * 2 - 1
+    ids = torch.randint(2, int(c.text_config.vocab_size), (num_prompts, TEXT_LEN), generator=gen)
+    mask = torch.ones(num_prompts, TEXT_LEN, dtype=torch.long)
+    mask[:, TEXT_LEN // 2 :] = 0
+    return {
+        "pixel_values": pixels, "input_ids": ids, "attention_mask": mask,
+        "fpn_0": torch.randn(1, d, 4 * g, 4 * g, generator=gen), "fpn_1": torch.randn(1, d, 2 * g, 2 * g, generator=gen),
+        "fpn_2": torch.randn(1, d, g, g, generator=gen), "pos_2": torch.randn(1, d, g, g, generator=gen),
+        "text_features": torch.randn(num_prompts, TEXT_LEN, d, generator=gen), "text_mask": mask,
+        "memory": torch.randn(num_prompts, g * g, d, generator=gen),
+        "queries": torch.randn(num_prompts, num_queries, d, generator=gen),
+    }
+
+
+def export_sam3(sam3, out_dir: Path, attn_chunk: int | None = DEFAULT_ATTN_CHUNK, progress=None) -> dict[str, Path]:
+    """Export the four SAM 3 graphs into ``out_dir/models``; returns {graph name: .onnx path}."""
+    from torch.export import Dim
+
+    out_dir = Path(out_dir)
+    sam3 = sam3.eval()
+    prep = sam3_preprocessing(sam3)
+    c = sam3.config
+    g = prep["size"] // int(c.vision_config.backbone_config.patch_size)
+    info = {"preprocessing": prep, "grid": g, "num_queries": int(c.detr_decoder_config.num_queries),
+            "text_len": TEXT_LEN, "hidden_size": int(c.detr_encoder_config.hidden_size)}
+    ex = example_inputs(sam3)
+    P, M, K = Dim("P", min=1, max=4096), Dim("M", min=1, max=4096), Dim("K", min=1, max=4096)
+    specs = {
+        "sam3_vision": (Sam3VisionGraph(sam3), ("pixel_values",), VISION_OUTPUTS, None),
+        "sam3_text": (Sam3TextGraph(sam3), TEXT_INPUTS, TEXT_OUTPUTS,
+                      {"input_ids": {0: P}, "attention_mask": {0: P}}),
+        "sam3_decoder": (Sam3DecoderGraph(sam3, attn_chunk), DECODER_INPUTS, DECODER_OUTPUTS,
+                         {"fpn_2": None, "pos_2": None, "text_features": {0: P}, "text_mask": {0: P}}),
+        "sam3_mask": (Sam3MaskGraph(sam3), MASK_INPUTS, MASK_OUTPUTS,
+                      {"fpn_0": None, "fpn_1": None, "memory": {0: M}, "text_features": {0: M},
+                       "text_mask": {0: M}, "queries": {0: M, 1: K}}),
+    }
+    paths = {}
+    for name, (module, ins, outs, dyn) in specs.items():
+        t0 = time.perf_counter()
+        meta = _metadata(name, {**info, "attn_chunk": attn_chunk if name == "sam3_decoder" else None})
+        paths[name] = export_graph(module.eval(), [ex[k] for k in ins], out_dir / "models" / f"{name}.onnx",
+                                   ins, outs, dyn, meta)
+        if progress:
+            progress(name, time.perf_counter() - t0)
+    return paths
+
+
+def save_tokenizer(tokenizer, out_dir: Path) -> Path:
+    """``tokenizer/tokenizer.json`` with padding/truncation to 32 baked in (the runtime just encodes)."""
+    path = Path(out_dir) / "tokenizer" / "tokenizer.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tokenizer.save(str(tmp))
+    tmp.replace(path)
+    return path

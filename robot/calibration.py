@@ -1,0 +1,272 @@
+"""LeRobot's calibration file for the SO-101, ticks <-> joint angles, and the calibration procedure.
+
+The file is LeRobot's own JSON (``{motor: {id, drive_mode, homing_offset, range_min, range_max}}``), so
+an arm calibrated with ``lerobot-calibrate`` is reused as is, and a file written here works in LeRobot.
+Angles use LeRobot's degrees mode, ``deg = (raw - (min + max) / 2) * 360 / 4095``: the middle of the
+calibrated range is the zero of the so101_new_calib URDF, so these angles feed the kinematics directly.
+The gripper is a percentage of its range (0 = closed, 100 = open), as LeRobot's RANGE_0_100.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from clon.errors import ClonError
+from clon.robot.files import atomic_write_json
+from clon.robot.control_table import MAX_TICK, MOTOR_NAMES, SO101_MOTORS
+from clon.robot.kinematics import GRIPPER_LIMITS_DEG, SO101_JOINTS
+
+FULL_TURN_MOTORS = ("wrist_roll",)  # LeRobot records wrist_roll as a full turn 0..4095
+HALF_TURN = MAX_TICK // 2  # 2047: Present_Position at the middle pose after homing
+
+
+class CalibrationError(ClonError):
+    """A calibration file that is missing, malformed, or for another arm."""
+
+
+class CalibrationMismatchError(CalibrationError):
+    """The file does not match what the connected motors store (another arm, or re-calibrated since)."""
+
+
+class JointLimitError(ClonError):
+    """A joint goal outside the calibrated/URDF limits (never clipped silently)."""
+
+
+@dataclass
+class MotorCalibration:
+    id: int
+    drive_mode: int
+    homing_offset: int
+    range_min: int
+    range_max: int
+
+    @property
+    def mid(self) -> float:
+        return (self.range_min + self.range_max) / 2.0
+
+    @property
+    def sign(self) -> int:
+        return -1 if self.drive_mode else 1
+
+
+_FIELDS = ("id", "drive_mode", "homing_offset", "range_min", "range_max")
+
+
+@dataclass
+class Calibration:
+    motors: dict[str, MotorCalibration]
+    source: str = "<memory>"
+
+    # ---- conversions -----------------------------------------------------------------------------
+    def to_degrees(self, name: str, ticks: float) -> float:
+        c = self.motors[name]
+        return c.sign * (ticks - c.mid) * 360.0 / MAX_TICK
+
+    def from_degrees(self, name: str, degrees: float) -> int:
+        c = self.motors[name]
+        return int(round(c.sign * degrees * MAX_TICK / 360.0 + c.mid))
+
+    def gripper_to_percent(self, ticks: float) -> float:
+        c = self.motors["gripper"]
+        pct = (ticks - c.range_min) / (c.range_max - c.range_min) * 100.0
+        return 100.0 - pct if c.drive_mode else pct
+
+    def gripper_from_percent(self, percent: float) -> int:
+        c = self.motors["gripper"]
+        pct = 100.0 - percent if c.drive_mode else percent
+        return int(round(c.range_min + pct / 100.0 * (c.range_max - c.range_min)))
+
+    def joint_limits_deg(self, name: str) -> tuple[float, float]:
+        """Allowed joint range: the calibrated range (in degrees) intersected with the URDF limits."""
+        c = self.motors[name]
+        a, b = sorted((self.to_degrees(name, c.range_min), self.to_degrees(name, c.range_max)))
+        urdf = {j.name: (math.degrees(j.lower), math.degrees(j.upper)) for j in SO101_JOINTS}
+        lo, hi = urdf.get(name, GRIPPER_LIMITS_DEG)
+        return max(a, lo), min(b, hi)
+
+    def goal_ticks(self, joints_deg: dict[str, float], gripper_percent: float | None = None) -> dict[str, int]:
+        """Arm joint angles (deg) (+ gripper %) -> Goal_Position ticks, refusing anything out of limits."""
+        out = {}
+        for name, deg in joints_deg.items():
+            lo, hi = self.joint_limits_deg(name)
+            if not lo - 1e-6 <= deg <= hi + 1e-6:
+                raise JointLimitError(
+                    f"joint {name!r}: goal {deg:.2f} deg is outside its limits [{lo:.2f}, {hi:.2f}] deg "
+                    f"(calibration {self.source} and the URDF)"
+                )
+            out[name] = self.from_degrees(name, deg)
+        if gripper_percent is not None:
+            if not 0.0 <= gripper_percent <= 100.0:
+                raise JointLimitError(f"gripper: goal {gripper_percent:.1f}% is outside [0, 100]%")
+            out["gripper"] = self.gripper_from_percent(gripper_percent)
+        for name, tick in out.items():
+            c = self.motors[name]
+            if not c.range_min <= tick <= c.range_max:
+                raise JointLimitError(
+                    f"motor {name!r}: goal {tick} ticks outside the calibrated range [{c.range_min}, {c.range_max}]"
+                )
+        return out
+
+    # ---- file ------------------------------------------------------------------------------------
+    def to_json(self) -> dict:
+        return {name: asdict(c) for name, c in self.motors.items()}
+
+    def save(self, path: str | Path) -> Path:
+        return atomic_write_json(path, self.to_json())
+
+
+def parse_calibration(data: object, source: str = "<memory>") -> Calibration:
+    """Validate LeRobot calibration JSON for an SO-101 (names, ids, value ranges)."""
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{source}: expected a JSON object {{motor: {{...}}}}, got {type(data).__name__}")
+    names = set(data)
+    if names != set(MOTOR_NAMES):
+        raise CalibrationError(
+            f"{source}: this calibration is for another arm: motors {sorted(names)}, expected the SO-101's "
+            f"{list(MOTOR_NAMES)} (missing {sorted(set(MOTOR_NAMES) - names)}, extra {sorted(names - set(MOTOR_NAMES))})"
+        )
+    motors = {}
+    for m in SO101_MOTORS:
+        entry = data[m.name]
+        if not isinstance(entry, dict) or set(_FIELDS) - set(entry):
+            raise CalibrationError(f"{source}: motor {m.name!r} needs fields {list(_FIELDS)}, got {entry!r}")
+        vals = {}
+        for f in _FIELDS:
+            v = entry[f]
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise CalibrationError(f"{source}: {m.name}.{f} must be an integer, got {v!r}")
+            vals[f] = v
+        c = MotorCalibration(**vals)
+        if c.id != m.id:
+            raise CalibrationError(f"{source}: {m.name}.id is {c.id}, the SO-101 uses id {m.id} (file for another arm?)")
+        if c.drive_mode not in (0, 1):
+            raise CalibrationError(f"{source}: {m.name}.drive_mode must be 0 or 1, got {c.drive_mode}")
+        if not -2047 <= c.homing_offset <= 2047:
+            raise CalibrationError(f"{source}: {m.name}.homing_offset {c.homing_offset} outside [-2047, 2047]")
+        if not 0 <= c.range_min < c.range_max <= MAX_TICK:
+            raise CalibrationError(
+                f"{source}: {m.name} range [{c.range_min}, {c.range_max}] must satisfy 0 <= min < max <= {MAX_TICK}"
+            )
+        motors[m.name] = c
+    return Calibration(motors, source)
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(
+            f"calibration file {str(path)!r} not found; run `clon robot calibrate --port PORT --out {path}` "
+            "or pass LeRobot's file (~/.cache/huggingface/lerobot/calibration/robots/so101_follower/<id>.json)"
+        )
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(f"{path}: not valid JSON ({exc})") from None
+    return parse_calibration(data, str(path))
+
+
+def default_calibration() -> Calibration:
+    """A nominal calibration (zero offset, the URDF limits around tick 2047); for simulation only."""
+    motors = {}
+    for m in SO101_MOTORS:
+        if m.name in FULL_TURN_MOTORS:
+            lo, hi = 0, MAX_TICK
+        elif m.name == "gripper":
+            lo, hi = 2047 - 110, 2047 + 1025  # about -10 .. 100 deg of jaw
+        else:
+            joint = next(j for j in SO101_JOINTS if j.name == m.name)
+            half = int(math.degrees(max(-joint.lower, joint.upper)) * MAX_TICK / 360.0) + 1
+            lo, hi = HALF_TURN - half, HALF_TURN + half
+        motors[m.name] = MotorCalibration(m.id, 0, 0, lo, hi)
+    return Calibration(motors, "<nominal simulation calibration>")
+
+
+# ---- bus side ------------------------------------------------------------------------------------
+def write_to_bus(cal: Calibration, bus) -> None:
+    """Store offsets and limits in the motors' EPROM (torque must be off; LeRobot's write_calibration)."""
+    bus.disable_torque()
+    for name, c in cal.motors.items():
+        bus.write("Homing_Offset", name, c.homing_offset)
+        bus.write("Min_Position_Limit", name, c.range_min)
+        bus.write("Max_Position_Limit", name, c.range_max)
+
+
+def check_against_bus(cal: Calibration, bus) -> None:
+    """Refuse a file whose offsets/limits differ from the connected motors' (a file for another arm)."""
+    diffs = []
+    for name, c in cal.motors.items():
+        for register, want in (
+            ("Homing_Offset", c.homing_offset),
+            ("Min_Position_Limit", c.range_min),
+            ("Max_Position_Limit", c.range_max),
+        ):
+            got = bus.read(register, name)
+            if got != want:
+                diffs.append(f"{name}.{register}: file {want}, motor {got}")
+    if diffs:
+        raise CalibrationMismatchError(
+            f"calibration {cal.source} does not match the arm on {bus.port_name}: " + "; ".join(diffs)
+            + ". It was made for another arm (or the arm was recalibrated): run `clon robot calibrate`, or "
+            "pass --write-calibration to store this file in the motors."
+        )
+
+
+def run_calibration(
+    bus,
+    wait_for_user: Callable[[str], None],
+    recording_done: Callable[[], bool],
+    on_sample: Callable[[dict[str, int]], None] | None = None,
+    period_s: float = 0.02,
+) -> Calibration:
+    """LeRobot's SO-101 procedure: middle pose -> half-turn homing, then sweep every joint's range.
+
+    ``wait_for_user(msg)`` blocks until the user confirms; ``recording_done()`` polls whether the user
+    ended the range sweep (the CLI: Enter pressed). Results are written to the motors and returned.
+    """
+    names = list(bus.motors)
+    bus.disable_torque()
+    for name in names:
+        bus.write("Operating_Mode", name, 0)
+        bus.write("Homing_Offset", name, 0)
+        bus.write("Min_Position_Limit", name, 0)
+        bus.write("Max_Position_Limit", name, MAX_TICK)
+    wait_for_user("Move the arm to the middle of its range of motion and press ENTER...")
+    raw = bus.sync_read("Present_Position", names)
+    offsets = {n: int(raw[n]) - HALF_TURN for n in names}
+    for n in names:
+        bus.write("Homing_Offset", n, offsets[n])
+    sweep = [n for n in names if n not in FULL_TURN_MOTORS]
+    wait_for_user(
+        f"Move all joints except {list(FULL_TURN_MOTORS)} sequentially through their entire ranges of motion; "
+        "press ENTER to start recording, and ENTER again to stop..."
+    )
+    pos = bus.sync_read("Present_Position", sweep)
+    mins, maxs = dict(pos), dict(pos)
+    while True:
+        pos = bus.sync_read("Present_Position", sweep)
+        for n, v in pos.items():
+            mins[n], maxs[n] = min(mins[n], v), max(maxs[n], v)
+        if on_sample is not None:
+            on_sample(pos)
+        if recording_done():
+            break
+        time.sleep(period_s)
+    flat = [n for n in sweep if maxs[n] - mins[n] < 50]
+    if flat:
+        raise CalibrationError(
+            f"joint(s) {flat} barely moved during the range sweep (< 50 ticks); move each joint end to end"
+        )
+    motors = {}
+    for m in SO101_MOTORS:
+        if m.name not in bus.motors:
+            continue
+        lo, hi = (0, MAX_TICK) if m.name in FULL_TURN_MOTORS else (int(mins[m.name]), int(maxs[m.name]))
+        motors[m.name] = MotorCalibration(m.id, 0, offsets[m.name], lo, hi)
+    cal = Calibration(motors, f"<calibrated on {bus.port_name}>")
+    write_to_bus(cal, bus)
+    return cal

@@ -1,0 +1,302 @@
+"""Open-loop top-down pick-and-place (paper appendix: box centre -> table point -> IK -> down-to-surface).
+
+``plan_pick`` turns a table point into waypoints (home, above, descend, close, lift, above place,
+descend, open, lift, home); straight vertical segments are solved by IK every centimetre. ``interpolate``
+splits them so no joint changes more than ``max_step_deg`` per goal. ``execute`` streams the goals over
+the bus with speed/acceleration caps, checks every goal against the calibration limits before it is
+sent, and turns torque off on any exception or Ctrl-C before re-raising.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from clon.errors import ClonError
+from clon.robot.bus import BusError
+from clon.robot.calibration import Calibration
+from clon.robot.control_table import ARM_JOINTS
+from clon.robot.kinematics import DOWN, UnreachableError, fk, solve_ik
+from clon.robot.table import BaseToTable, TableCalibration
+
+DetectionSource = Callable[[np.ndarray], list[dict]]  # rgb -> runtime records
+
+
+class NoDetectionError(ClonError):
+    pass
+
+
+class MotionError(ClonError):
+    """The arm did not reach a goal in time (blocked, overloaded, or speed cap too low)."""
+
+
+class StepCapError(ClonError):
+    pass
+
+
+@dataclass
+class PickConfig:
+    grasp_height: float = 0.015  # m, gripper frame above the table top when closing
+    approach_height: float = 0.04  # m above the grasp point; the descent from there is straight down
+    lift_height: float = 0.10  # m above the table after grasping
+    place_height: float = 0.03  # m above the table when releasing
+    gripper_open: float = 70.0  # % of the calibrated gripper range
+    gripper_closed: float = 0.0
+    yaw_deg: float = 0.0  # jaw yaw (wrist roll preference)
+    max_step_deg: float = 4.0  # per-goal joint change cap
+    max_gripper_step: float = 20.0  # % per goal
+    velocity: int = 1500  # Goal_Velocity cap, ticks/s (about 130 deg/s)
+    acceleration: int = 50  # Acceleration register cap (x 100 ticks/s^2 on the STS3215)
+    linear_step: float = 0.01  # m between IK solutions on vertical segments
+    tolerance_ticks: int = 25  # a goal counts as reached within this
+    home_xyz: tuple[float, float, float] = (0.17, 0.0, 0.14)  # base frame, gripper pointing down
+
+
+@dataclass
+class Waypoint:
+    label: str
+    joints_deg: np.ndarray  # 5 arm joints
+    gripper: float  # %
+    xyz: np.ndarray | None = None  # base-frame gripper position the IK was asked for
+
+
+@dataclass
+class Step:
+    joints_deg: np.ndarray
+    gripper: float
+    label: str
+
+
+@dataclass
+class PickPlan:
+    target_table: tuple[float, float]
+    place_table: tuple[float, float]
+    waypoints: list[Waypoint] = field(default_factory=list)
+
+
+# ---- perception -> table -------------------------------------------------------------------------
+def box_centre_pixel(bbox: Sequence[float]) -> tuple[float, float]:
+    """[x, y, w, h] (pixel edges, COCO) -> centre in OpenCV pixel-centre coordinates (as ArUco corners)."""
+    x, y, w, h = (float(v) for v in bbox)
+    return x + w / 2.0 - 0.5, y + h / 2.0 - 0.5
+
+
+def locate_target(rgb: np.ndarray, detect: DetectionSource, name: str, table: TableCalibration,
+                  min_score: float = 0.0) -> tuple[np.ndarray, dict]:
+    """The best-scoring detection named ``name`` -> its box centre on the table (m, table frame)."""
+    height, width = rgb.shape[:2]
+    table.check_image_size(width, height)
+    records = detect(rgb)
+    wanted = name.strip().lower()
+    hits = [r for r in records if str(r.get("name", "")).lower() == wanted and float(r.get("score", 0)) >= min_score]
+    if not hits:
+        seen = sorted({f"{r.get('name')} ({float(r.get('score', 0)):.2f})" for r in records})
+        raise NoDetectionError(
+            f"no detection of {name!r} (score >= {min_score}) in the frame; detected: {seen or 'nothing'}"
+        )
+    best = max(hits, key=lambda r: float(r["score"]))
+    uv = box_centre_pixel(best["bbox"])
+    return table.pixel_to_table([uv])[0], best
+
+
+# ---- planning ------------------------------------------------------------------------------------
+def _limits_rad(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
+    lims = np.radians([cal.joint_limits_deg(n) for n in ARM_JOINTS])
+    return lims[:, 0], lims[:, 1]
+
+
+def _ik_deg(xyz, cal: Calibration, yaw_deg: float, seed: np.ndarray | None, what: str, strict: bool) -> np.ndarray:
+    """IK in degrees. ``strict``: straight top-down (the descent to the object); otherwise the approach is
+    only a preference, because the SO-101 cannot point straight down above ~8 cm (wrist_flex limit)."""
+    lo, hi = _limits_rad(cal)
+    seeds = None if seed is None else np.vstack([np.radians(seed), np.zeros(5)])
+    kw = {} if strict else {"approach_weight": 0.002, "approach_tol": math.radians(75.0)}
+    try:
+        res = solve_ik(xyz, DOWN, math.radians(yaw_deg), lo, hi, seeds=seeds, **kw)
+    except UnreachableError as exc:
+        raise UnreachableError(f"{what}: {exc}") from None
+    return np.degrees(res.q)
+
+
+def plan_pick(target_table, place_table, base: BaseToTable, cal: Calibration, cfg: PickConfig) -> PickPlan:
+    """Waypoints of the whole pick-and-place; raises ``UnreachableError`` naming the unreachable step."""
+    plan = PickPlan((float(target_table[0]), float(target_table[1])), (float(place_table[0]), float(place_table[1])))
+    if cfg.grasp_height < 0 or cfg.place_height < 0:
+        raise ClonError("grasp/place height must be >= 0 m above the table")
+    wp = plan.waypoints
+    home = np.asarray(cfg.home_xyz, float)
+    q = _ik_deg(home, cal, cfg.yaw_deg, None, "home pose", strict=False)
+    wp.append(Waypoint("home", q, cfg.gripper_open, home))
+
+    def vertical(label, xy, z_from, z_to, gripper, strict=False):
+        nonlocal q
+        n = max(1, int(math.ceil(abs(z_to - z_from) / cfg.linear_step)))
+        for k in range(1, n + 1):
+            z = z_from + (z_to - z_from) * k / n
+            p = base.table_to_base(xy, z)
+            q = _ik_deg(p, cal, cfg.yaw_deg, q, f"{label} at table {np.round(xy, 3).tolist()} z={z:.3f} m", strict)
+            wp.append(Waypoint(label, q, gripper, p))
+
+    def above(label, xy, z, gripper, strict=False):
+        nonlocal q
+        p = base.table_to_base(xy, z)
+        q = _ik_deg(p, cal, cfg.yaw_deg, q, f"{label} at table {np.round(xy, 3).tolist()}", strict)
+        wp.append(Waypoint(label, q, gripper, p))
+
+    t, pl = plan.target_table, plan.place_table
+    z_above = cfg.grasp_height + cfg.approach_height
+    above("above target", t, z_above, cfg.gripper_open, strict=True)
+    vertical("descend", t, z_above, cfg.grasp_height, cfg.gripper_open, strict=True)
+    wp.append(Waypoint("close", q, cfg.gripper_closed, wp[-1].xyz))
+    vertical("lift", t, cfg.grasp_height, cfg.lift_height, cfg.gripper_closed)
+    above("above place", pl, cfg.lift_height, cfg.gripper_closed)
+    vertical("lower", pl, cfg.lift_height, cfg.place_height, cfg.gripper_closed)
+    wp.append(Waypoint("open", q, cfg.gripper_open, wp[-1].xyz))
+    vertical("retreat", pl, cfg.place_height, cfg.lift_height, cfg.gripper_open)
+    wp.append(Waypoint("home", wp[0].joints_deg, cfg.gripper_open, home))
+    return plan
+
+
+def interpolate(waypoints: Sequence[Waypoint], cfg: PickConfig, start_deg: np.ndarray | None = None,
+                start_gripper: float | None = None) -> list[Step]:
+    """Linear joint-space steps between waypoints, none changing a joint by more than the caps."""
+    steps: list[Step] = []
+    prev_q = np.asarray(start_deg if start_deg is not None else waypoints[0].joints_deg, float)
+    prev_g = float(start_gripper if start_gripper is not None else waypoints[0].gripper)
+    for w in waypoints:
+        dq = np.abs(w.joints_deg - prev_q).max()
+        n = max(1, int(math.ceil(max(dq / cfg.max_step_deg, abs(w.gripper - prev_g) / cfg.max_gripper_step) - 1e-9)))
+        for k in range(1, n + 1):
+            a = k / n
+            steps.append(Step(prev_q + a * (w.joints_deg - prev_q), prev_g + a * (w.gripper - prev_g), w.label))
+        prev_q, prev_g = np.asarray(w.joints_deg, float), float(w.gripper)
+    return steps
+
+
+def goals_for(steps: Sequence[Step], cal: Calibration) -> list[dict[str, int]]:
+    """Goal_Position ticks per step; any goal outside the calibration's limits raises (nothing is clipped)."""
+    out = []
+    for i, s in enumerate(steps):
+        try:
+            out.append(cal.goal_ticks(dict(zip(ARM_JOINTS, (float(v) for v in s.joints_deg))), s.gripper))
+        except ClonError as exc:
+            raise type(exc)(f"step {i + 1}/{len(steps)} ({s.label}): {exc}") from None
+    return out
+
+
+def format_trajectory(plan: PickPlan, steps: Sequence[Step], goals: Sequence[dict[str, int]]) -> str:
+    head = ["step", "phase"] + [f"{n}[deg]" for n in ARM_JOINTS] + ["gripper[%]", "goal ticks"]
+    lines = [
+        f"target (table) = ({plan.target_table[0]:.4f}, {plan.target_table[1]:.4f}) m, "
+        f"place (table) = ({plan.place_table[0]:.4f}, {plan.place_table[1]:.4f}) m, "
+        f"{len(plan.waypoints)} waypoints, {len(steps)} steps",
+        "  ".join(head),
+    ]
+    for i, (s, g) in enumerate(zip(steps, goals)):
+        joints = "  ".join(f"{v:8.2f}" for v in s.joints_deg)
+        ticks = ",".join(str(g[n]) for n in (*ARM_JOINTS, "gripper"))
+        lines.append(f"{i + 1:4d}  {s.label:12s}  {joints}  {s.gripper:6.1f}  [{ticks}]")
+    return "\n".join(lines)
+
+
+def joints_from_bus(bus, cal: Calibration) -> tuple[np.ndarray, float]:
+    pos = bus.sync_read("Present_Position")
+    q = np.array([cal.to_degrees(n, pos[n]) for n in ARM_JOINTS])
+    return q, cal.gripper_to_percent(pos["gripper"])
+
+
+# ---- execution -----------------------------------------------------------------------------------
+def execute(
+    bus,
+    cal: Calibration,
+    goals: Sequence[dict[str, int]],
+    cfg: PickConfig,
+    labels: Sequence[str] | None = None,
+    on_step: Callable[[int, str], None] | None = None,
+    step_timeout_s: float | None = None,
+) -> None:
+    """Send each goal, wait until reached; on ANY exception (Ctrl-C included) torque goes off first."""
+    max_step_ticks = int(math.ceil(cfg.max_step_deg * 4095 / 360.0)) + 2
+    try:
+        names = list(bus.motors)
+        bus.sync_write("Goal_Velocity", {n: cfg.velocity for n in names})
+        bus.sync_write("Acceleration", {n: cfg.acceleration for n in names})
+        present = bus.sync_read("Present_Position")
+        bus.sync_write("Goal_Position", present)  # enabling torque must not make the arm jump
+        bus.enable_torque()
+        last = dict(present)
+        for i, goal in enumerate(goals):
+            for n, v in goal.items():
+                cap = max_step_ticks if n != "gripper" else int(cfg.max_gripper_step / 100 * 4095) + 2
+                if abs(v - last[n]) > cap:
+                    raise StepCapError(
+                        f"step {i + 1}: {n} would move {abs(v - last[n])} ticks in one goal (cap {cap}); "
+                        "the plan must start at the arm's current pose"
+                    )
+            bus.sync_write("Goal_Position", goal)
+            _wait_reached(bus, goal, cfg, step_timeout_s, i, len(goals))
+            last = dict(goal)
+            if on_step is not None:
+                on_step(i, labels[i] if labels else "")
+    except BaseException as exc:
+        unconfirmed = bus.torque_off_all()
+        note = "torque turned off on all motors" if not unconfirmed else (
+            f"torque turned off; could NOT confirm it for {unconfirmed} (they do not answer) - cut the power"
+        )
+        if isinstance(exc, ClonError):
+            raise type(exc)(f"{exc}; motion stopped, {note}") from None
+        raise
+
+
+def _wait_reached(bus, goal: dict[str, int], cfg: PickConfig, timeout_s: float | None, i: int, n: int) -> None:
+    """Poll until every joint is within tolerance; the gripper also counts as done once it stalls
+    (it closes on the object and stops short of its goal)."""
+    deadline = time.monotonic() + (timeout_s if timeout_s is not None else 2.0 + 3.0 * 4095 / max(cfg.velocity, 1))
+    last_g, last_move = None, time.monotonic()
+    while True:
+        pos = bus.sync_read("Present_Position", list(goal))
+        err = {k: abs(pos[k] - v) for k, v in goal.items()}
+        now = time.monotonic()
+        g_done = True
+        if "gripper" in goal:
+            if last_g is None or abs(pos["gripper"] - last_g) > 2:
+                last_g, last_move = pos["gripper"], now
+            g_done = err["gripper"] <= cfg.tolerance_ticks or now - last_move > 0.15
+        if g_done and all(e <= cfg.tolerance_ticks for k, e in err.items() if k != "gripper"):
+            return
+        if now > deadline:
+            worst = max(err, key=err.get)
+            raise MotionError(
+                f"step {i + 1}/{n}: {worst!r} is {err[worst]} ticks from its goal {goal[worst]} after the timeout "
+                "(blocked, overloaded, or too slow a velocity cap)"
+            )
+        time.sleep(0.003)
+
+
+def gripper_position(joints_deg) -> np.ndarray:
+    """Base-frame gripper-frame position (m) for arm joint angles in degrees."""
+    return fk(np.radians(joints_deg))[:3, 3]
+
+
+__all__ = [
+    "BusError",
+    "DetectionSource",
+    "NoDetectionError",
+    "MotionError",
+    "StepCapError",
+    "PickConfig",
+    "PickPlan",
+    "plan_pick",
+    "interpolate",
+    "goals_for",
+    "execute",
+    "locate_target",
+    "box_centre_pixel",
+    "format_trajectory",
+    "joints_from_bus",
+    "gripper_position",
+]

@@ -1,0 +1,137 @@
+"""`clon robot pick`: frame -> detection -> table point -> plan -> (dry run | execute), real or simulated."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from clon.errors import ClonError
+from clon.robot.pick import DetectionSource
+
+
+def detection_source(bundle: str | None = None, server: str | None = None) -> tuple[DetectionSource, str]:
+    """The runtime's detector behind one callable ``rgb -> list[dict]`` (records: name, bbox, score)."""
+    if bundle:
+        from clon.runtime.detector import Detector
+
+        det = Detector.from_bundle(bundle)
+        return (lambda rgb: det(rgb).to_records()), f"CLON runtime (bundle {bundle})"
+    if server:
+        from clon.runtime.client import DetectionClient
+
+        client = DetectionClient(server)
+        return client.detect, f"CLON detection server {server}"
+    raise ClonError("no detector: pass --bundle BUNDLE (local) or --server URL (remote), or --sim")
+
+
+def _config(args):
+    from clon.robot.pick import PickConfig
+
+    return PickConfig(
+        grasp_height=args.grasp_height,
+        approach_height=args.approach_height,
+        lift_height=args.lift_height,
+        yaw_deg=args.yaw,
+        max_step_deg=args.max_step_deg,
+        velocity=args.velocity,
+        acceleration=args.acceleration,
+    )
+
+
+def run_pick(args) -> int:
+    from tqdm import tqdm
+
+    from clon.robot.bus import FeetechBus
+    from clon.robot.calibration import check_against_bus, default_calibration, load_calibration, write_to_bus
+    from clon.robot.frames import capture_frame
+    from clon.robot.pick import format_trajectory, goals_for, interpolate, joints_from_bus, locate_target, plan_pick
+    from clon.robot.pick import execute, gripper_position
+    from clon.robot.table import DEFAULT_LAYOUT, BaseToTable, TableCalibration, calibrate_table
+
+    cfg = _config(args)
+    sim = scene = None
+    if args.sim:
+        from clon.robot.sim_bus import SimBus
+        from clon.robot.sim_scene import SIM_BASE, ColourStandInDetector, render_scene
+
+        cal = load_calibration(args.calibration) if args.calibration else default_calibration()
+        scene = render_scene(tuple(args.sim_target))
+        frame = scene.image_bgr
+        table = TableCalibration.load(args.table) if args.table else calibrate_table(frame, DEFAULT_LAYOUT)
+        base = BaseToTable.load(args.base) if args.base else SIM_BASE
+        if args.bundle:
+            detect, label = detection_source(bundle=args.bundle)
+        else:
+            detect = ColourStandInDetector(args.object)
+            label = f"STAND-IN: {ColourStandInDetector.label}; pass --bundle for the CLON runtime"
+        sim = SimBus(speed=6000.0)
+        for name, c in cal.motors.items():  # a simulated arm that was calibrated with this file
+            m = next(m for m in sim.motors.values() if m.id == c.id)
+            m.set("Homing_Offset", c.homing_offset)
+            m.set("Min_Position_Limit", c.range_min)
+            m.set("Max_Position_Limit", c.range_max)
+        port = sim.start()
+        print(f"simulated bus on {port}; synthetic frame with the object at table {tuple(args.sim_target)} m")
+        bus = FeetechBus(port, min_timeout_ms=200, retries=2)
+    else:
+        missing = [f for f in ("calibration", "table", "base") if getattr(args, f) is None]
+        if missing:
+            raise ClonError(f"pick needs {', '.join('--' + m for m in missing)} (or --sim to try it simulated)")
+        if args.port is None and not args.dry_run:
+            raise ClonError("pick needs --port (the arm's serial port), or --dry-run to only plan")
+        cal = load_calibration(args.calibration)
+        table = TableCalibration.load(args.table)
+        base = BaseToTable.load(args.base)
+        detect, label = detection_source(args.bundle, args.server)
+        frame = capture_frame(args.image, args.camera)
+        bus = FeetechBus(args.port, baudrate=args.baudrate) if args.port else None
+
+    try:
+        print(f"detector: {label}")
+        xy, rec = locate_target(np.ascontiguousarray(frame[..., ::-1]), detect, args.object, table, args.min_score)
+        print(f"{args.object}: score {float(rec['score']):.3f}, box {[round(float(v), 1) for v in rec['bbox']]} px "
+              f"-> table ({xy[0]:.4f}, {xy[1]:.4f}) m")
+        if scene is not None:
+            err = float(np.linalg.norm(np.asarray(scene.target_xy) - xy))
+            print(f"  (simulation truth {scene.target_xy}: table-point error {err * 1000:.1f} mm)")
+        plan = plan_pick(xy, args.place, base, cal, cfg)
+        if bus is not None:
+            bus.connect()
+            if args.write_calibration:
+                write_to_bus(cal, bus)
+            else:
+                check_against_bus(cal, bus)
+            start_q, start_g = joints_from_bus(bus, cal)
+        else:
+            start_q, start_g = plan.waypoints[0].joints_deg, plan.waypoints[0].gripper
+        steps = interpolate(plan.waypoints, cfg, start_q, start_g)
+        goals = goals_for(steps, cal)
+        if args.dry_run:
+            print(format_trajectory(plan, steps, goals))
+            print("dry run: nothing was moved")
+            return 0
+        grasp = {}
+        bar = tqdm(total=len(goals), desc="pick-and-place", unit="goal")
+
+        def on_step(i: int, phase: str) -> None:
+            bar.update(1)
+            bar.set_postfix_str(phase)
+            if phase == "close" and not grasp:
+                q, _ = joints_from_bus(bus, cal)
+                grasp["xyz"] = gripper_position(q)
+
+        try:
+            execute(bus, cal, goals, cfg, [s.label for s in steps], on_step)
+        finally:
+            bar.close()
+        print(f"done: {len(goals)} goals sent")
+        if scene is not None and grasp:
+            truth = base.table_to_base(scene.target_xy, cfg.grasp_height)
+            err = float(np.linalg.norm(grasp["xyz"] - truth))
+            print(f"simulated grasp: gripper frame {np.round(grasp['xyz'], 4).tolist()} m (base), "
+                  f"{err * 1000:.1f} mm from the object's true centre at grasp height")
+        return 0
+    finally:
+        if bus is not None:
+            bus.disconnect()
+        if sim is not None:
+            sim.stop()

@@ -1,0 +1,325 @@
+"""A simulated STS3215 bus on a pseudo-terminal, speaking the real Feetech protocol 0.
+
+The real ``scservo_sdk`` (which opens the port with pyserial) talks to it unchanged, so the bus code,
+the calibration procedure and pick-and-place run end to end without hardware. Each motor keeps its
+control table in memory; goals are approached at a finite speed; faults can be injected (a silent
+motor, corrupt checksums, the overload bit), immediately or after a number of goal writes so that a
+fault can strike mid-motion.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import termios
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+
+from clon.robot.control_table import (
+    CONTROL_TABLE,
+    DEFAULT_BAUDRATE,
+    ERRBIT_OVERLOAD,
+    FACTORY_DEFAULTS,
+    RESOLUTION,
+    SO101_MOTORS,
+    TABLE_SIZE,
+    Motor,
+    decode_register,
+    encode_register,
+)
+
+INST_PING, INST_READ, INST_WRITE, INST_SYNC_READ, INST_SYNC_WRITE = 1, 2, 3, 0x82, 0x83
+BROADCAST_ID = 0xFE
+FAULTS = ("silent", "bad_checksum", "overload")
+DEFAULT_SPEED = 3000.0  # ticks/s when Goal_Velocity is 0 (about 260 deg/s, an unloaded STS3215 at 12 V)
+
+
+def checksum(body: bytes | list[int]) -> int:
+    """Feetech checksum over ID..last param: ~sum & 0xFF."""
+    return (~sum(body)) & 0xFF
+
+
+def status_packet(motor_id: int, error: int, params: bytes = b"") -> bytes:
+    body = bytes([motor_id, len(params) + 2, error]) + bytes(params)
+    return b"\xff\xff" + body + bytes([checksum(body)])
+
+
+@dataclass
+class SimMotor:
+    """One simulated STS3215: memory, the raw encoder angle, active faults."""
+
+    id: int
+    model: int
+    actual: float  # raw encoder ticks (before Homing_Offset), 0..4095
+    mem: bytearray = field(default_factory=lambda: bytearray(TABLE_SIZE))
+    faults: set[str] = field(default_factory=set)
+    goal_writes: int = 0
+
+    def get(self, name: str) -> int:
+        addr, size = CONTROL_TABLE[name]
+        return decode_register(name, int.from_bytes(self.mem[addr : addr + size], "little"))
+
+    def set(self, name: str, value: int) -> None:
+        addr, size = CONTROL_TABLE[name]
+        self.mem[addr : addr + size] = encode_register(name, value).to_bytes(size, "little")
+
+    def present(self) -> int:
+        """Present_Position = actual - Homing_Offset, wrapped into one turn."""
+        return int(round(self.actual - self.get("Homing_Offset"))) % RESOLUTION
+
+
+class SimBus:
+    """STS3215 motors behind a pty. ``start()`` returns the device path to open (e.g. ``/dev/pts/3``)."""
+
+    def __init__(
+        self,
+        motors: tuple[Motor, ...] = SO101_MOTORS,
+        baudrate: int = DEFAULT_BAUDRATE,
+        speed: float = DEFAULT_SPEED,
+        initial_ticks: dict[int, float] | None = None,
+    ) -> None:
+        self.baudrate = baudrate
+        self.speed = float(speed)
+        self.motors: dict[int, SimMotor] = {}
+        for m in motors:
+            sm = SimMotor(m.id, m.model, float((initial_ticks or {}).get(m.id, RESOLUTION // 2)))
+            for name, value in FACTORY_DEFAULTS.items():
+                sm.set(name, value)
+            sm.set("ID", m.id)
+            sm.set("Model_Number", m.model)
+            sm.set("Goal_Position", sm.present())
+            self.motors[m.id] = sm
+        self.goal_log: list[tuple[int, int]] = []  # (motor id, Goal_Position) for every accepted goal
+        self.packets_seen = 0
+        self._pending: list[tuple[int, str, int]] = []  # (motor id, fault, at goal_writes)
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._master = self._slave = -1
+        self._last = time.monotonic()
+        self.port = ""
+
+    # ---- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> str:
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.port = os.ttyname(self._slave)
+        self._thread = threading.Thread(target=self._serve, name="sts3215-sim", daemon=True)
+        self._thread.start()
+        return self.port
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = -1
+
+    def __enter__(self) -> "SimBus":
+        if not self.port:
+            self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ---- test hooks ------------------------------------------------------------------------------
+    def inject(self, motor_id: int, fault: str, after_goal_writes: int = 0) -> None:
+        """Turn on ``fault`` for a motor now, or once it has received ``after_goal_writes`` more goals."""
+        if fault not in FAULTS:
+            raise ValueError(f"unknown fault {fault!r}; expected one of {FAULTS}")
+        with self._lock:
+            m = self.motors[motor_id]
+            if after_goal_writes <= 0:
+                self._activate(m, fault)
+            else:
+                self._pending.append((motor_id, fault, m.goal_writes + after_goal_writes))
+
+    def clear_faults(self) -> None:
+        with self._lock:
+            self._pending.clear()
+            for m in self.motors.values():
+                m.faults.clear()
+                m.set("Status", 0)
+
+    def register(self, motor_id: int, name: str) -> int:
+        with self._lock:
+            self._advance()
+            return self.motors[motor_id].get(name)
+
+    def move_by_hand(self, motor_id: int, present_ticks: float) -> None:
+        """Set where a (torque-off) motor is, in Present_Position ticks: a person moving the arm."""
+        with self._lock:
+            m = self.motors[motor_id]
+            m.actual = float(present_ticks + m.get("Homing_Offset")) % RESOLUTION
+
+    def settle(self) -> None:
+        """Jump every torque-on motor to its goal (tests that do not care about travel time)."""
+        with self._lock:
+            for m in self.motors.values():
+                if m.get("Torque_Enable") and "overload" not in m.faults and "silent" not in m.faults:
+                    m.actual = float(self._clamped_goal(m) + m.get("Homing_Offset")) % RESOLUTION
+
+    # ---- physics ---------------------------------------------------------------------------------
+    @staticmethod
+    def _clamped_goal(m: SimMotor) -> int:
+        goal = m.get("Goal_Position")
+        lo, hi = m.get("Min_Position_Limit"), m.get("Max_Position_Limit")
+        if lo or hi:  # the servo itself clamps goals to its position limits (0/0 = multi-turn: none)
+            goal = min(max(goal, lo), hi)
+        return goal
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        dt, self._last = now - self._last, now
+        for m in self.motors.values():
+            moving = 0
+            if m.get("Torque_Enable") and "overload" not in m.faults and "silent" not in m.faults:
+                goal, present = self._clamped_goal(m), m.present()
+                err = goal - present
+                v = m.get("Goal_Velocity")
+                speed = float(abs(v)) if v else self.speed
+                stepsize = speed * dt
+                if abs(err) <= stepsize:
+                    m.actual += err
+                elif err:
+                    m.actual += stepsize if err > 0 else -stepsize
+                    moving = 1
+                m.actual %= RESOLUTION
+            m.set("Present_Position", m.present())
+            m.set("Moving", moving)
+
+    def _activate(self, m: SimMotor, fault: str) -> None:
+        m.faults.add(fault)
+        if fault == "overload":  # the servo's protection unloads the motor and reports it
+            m.set("Status", m.get("Status") | ERRBIT_OVERLOAD)
+            m.set("Torque_Enable", 0)
+
+    def _error_byte(self, m: SimMotor) -> int:
+        return ERRBIT_OVERLOAD if "overload" in m.faults else 0
+
+    # ---- protocol --------------------------------------------------------------------------------
+    def _baud_matches(self) -> bool:
+        want = getattr(termios, f"B{self.baudrate}", None)
+        try:
+            attrs = termios.tcgetattr(self._master)
+        except termios.error:
+            return True
+        return want is None or attrs[4] == want
+
+    def _reply(self, m: SimMotor, params: bytes = b"") -> bytes:
+        if "silent" in m.faults:
+            return b""
+        pkt = bytearray(status_packet(m.id, self._error_byte(m), params))
+        if "bad_checksum" in m.faults:
+            pkt[-1] ^= 0x5A
+        return bytes(pkt)
+
+    def _write_mem(self, m: SimMotor, addr: int, data: bytes) -> None:
+        if "silent" in m.faults:
+            return
+        if "overload" in m.faults and addr <= CONTROL_TABLE["Torque_Enable"][0] < addr + len(data):
+            data = bytearray(data)
+            data[CONTROL_TABLE["Torque_Enable"][0] - addr] = 0  # stays unloaded until the fault clears
+        m.mem[addr : addr + len(data)] = data
+        goal_addr = CONTROL_TABLE["Goal_Position"][0]
+        if addr <= goal_addr and goal_addr + 2 <= addr + len(data):
+            m.goal_writes += 1
+            self.goal_log.append((m.id, m.get("Goal_Position")))
+            for pid, fault, at in list(self._pending):
+                if pid == m.id and m.goal_writes >= at:
+                    self._activate(m, fault)
+                    self._pending.remove((pid, fault, at))
+        if addr <= CONTROL_TABLE["Homing_Offset"][0] < addr + len(data):
+            pass  # Present_Position follows from the new offset at the next _advance
+
+    def _read_mem(self, m: SimMotor, addr: int, length: int) -> bytes:
+        return bytes(m.mem[addr : addr + length])
+
+    def handle(self, pkt: bytes) -> bytes:
+        """One instruction packet (already checksum-verified) -> the bytes the motors send back."""
+        motor_id, inst, params = pkt[2], pkt[4], pkt[5:-1]
+        self.packets_seen += 1
+        with self._lock:
+            self._advance()
+            targets = list(self.motors.values()) if motor_id == BROADCAST_ID else (
+                [self.motors[motor_id]] if motor_id in self.motors else []
+            )
+            out = bytearray()
+            if inst == INST_PING:
+                for m in targets:
+                    out += self._reply(m)
+            elif inst == INST_READ and len(params) == 2 and motor_id != BROADCAST_ID:
+                for m in targets:
+                    if "silent" not in m.faults:
+                        out += self._reply(m, self._read_mem(m, params[0], params[1]))
+            elif inst == INST_WRITE and len(params) >= 2:
+                for m in targets:
+                    self._write_mem(m, params[0], bytes(params[1:]))
+                    if motor_id != BROADCAST_ID:
+                        out += self._reply(m)
+            elif inst == INST_SYNC_READ and len(params) >= 2:
+                addr, length = params[0], params[1]
+                for mid in params[2:]:
+                    m = self.motors.get(mid)
+                    if m is not None:
+                        out += self._reply(m, self._read_mem(m, addr, length))
+            elif inst == INST_SYNC_WRITE and len(params) >= 2:
+                addr, length = params[0], params[1]
+                body = params[2:]
+                for i in range(0, len(body) - length, length + 1):
+                    m = self.motors.get(body[i])
+                    if m is not None:
+                        self._write_mem(m, addr, bytes(body[i + 1 : i + 1 + length]))
+            self._advance()
+            return bytes(out)
+
+    def _serve(self) -> None:
+        buf = bytearray()
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self._master], [], [], 0.02)
+            except (OSError, ValueError):
+                return
+            if not ready:
+                with self._lock:
+                    self._advance()
+                continue
+            try:
+                chunk = os.read(self._master, 4096)
+            except OSError:
+                return
+            buf += chunk
+            if not self._baud_matches():  # at the wrong baud rate the motors hear only noise
+                buf.clear()
+                continue
+            while True:
+                start = buf.find(b"\xff\xff")
+                if start < 0:
+                    buf.clear() if buf[-1:] != b"\xff" else None
+                    break
+                del buf[:start]
+                if len(buf) < 4:
+                    break
+                total = buf[3] + 4
+                if len(buf) < total:
+                    break
+                pkt = bytes(buf[:total])
+                if checksum(pkt[2:-1]) != pkt[-1]:  # a corrupt instruction is ignored, as on hardware
+                    del buf[:2]
+                    continue
+                del buf[:total]
+                reply = self.handle(pkt)
+                if reply:
+                    try:
+                        os.write(self._master, reply)
+                    except OSError:
+                        return
+

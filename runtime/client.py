@@ -1,0 +1,61 @@
+"""Client of ``clon serve`` (stdlib only), used by the robot side:
+
+    client = DetectionClient("http://127.0.0.1:8765")
+    for d in client.detect(rgb, depth_mm=depth, K=K):   # [{category_id, name, bbox [x,y,w,h], score, ...}]
+        ...
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import urllib.error
+import urllib.request
+
+import numpy as np
+
+from clon.errors import ClonError
+
+
+class DetectionServerError(ClonError):
+    """The server refused the request (4xx/5xx, message included) or could not be reached."""
+
+
+class DetectionClient:
+    def __init__(self, url: str = "http://127.0.0.1:8765", timeout: float = 120.0):
+        self.url = url.rstrip("/")
+        self.timeout = float(timeout)
+
+    def _request(self, path: str, body: bytes | None = None, content_type: str | None = None) -> dict:
+        req = urllib.request.Request(self.url + path, data=body, method="POST" if body is not None else "GET")
+        if content_type:
+            req.add_header("Content-Type", content_type)
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                return json.loads(resp.read().decode())
+        except urllib.error.HTTPError as exc:
+            try:
+                msg = json.loads(exc.read().decode()).get("error", exc.reason)
+            except Exception:
+                msg = exc.reason
+            raise DetectionServerError(f"{self.url}{path}: HTTP {exc.code}: {msg}") from None
+        except (urllib.error.URLError, OSError) as exc:
+            raise DetectionServerError(f"{self.url}{path}: cannot reach the detection server ({getattr(exc, 'reason', exc)})") from None
+
+    def health(self) -> dict:
+        return self._request("/health")
+
+    def detect_full(self, rgb: np.ndarray, depth_mm: np.ndarray | None = None, K: np.ndarray | None = None, with_masks: bool = False) -> dict:
+        """The whole answer: detections, timings, counts, weights, random_weights."""
+        arrays = {"rgb": np.ascontiguousarray(rgb)}
+        if depth_mm is not None:
+            arrays["depth_mm"] = np.asarray(depth_mm, dtype=np.float32)
+        if K is not None:
+            arrays["K"] = np.asarray(K, dtype=np.float64)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        return self._request("/detect" + ("?masks=1" if with_masks else ""), buf.getvalue(), "application/x-npz")
+
+    def detect(self, rgb: np.ndarray, depth_mm: np.ndarray | None = None, K: np.ndarray | None = None, with_masks: bool = False) -> list[dict]:
+        """Detections as records [{category_id, name, bbox [x,y,w,h], score, cues, ...}], best first."""
+        return self.detect_full(rgb, depth_mm, K, with_masks)["detections"]

@@ -1,0 +1,360 @@
+"""The torch-free detector: image (+ depth, K) -> SAM 3 proposals -> mask NMS -> DINOv3 descriptors ->
+calibrated proposal-object scores -> Detections (paper Sec. 3.2).
+
+    det = Detector.from_bundle("set.clon")
+    dets = det(rgb)                        # RGB only: geometry dropped, weights renormalised
+    dets = det(rgb, depth_mm=depth, K=K)   # RGB-D: all three cues
+
+``proposal_source`` replaces SAM 3 with any callable ``rgb -> Proposals`` (evaluation oracle, tests).
+Every threshold is a named field of ``DetectorConfig`` with the paper/reference default.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from clon.errors import ClonError
+from clon.runtime import scoring
+from clon.runtime.descriptors import DescriptorExtractor, mask_boxes
+from clon.runtime.detections import TIMING_KEYS, Detections
+from clon.runtime.io import MAX_IMAGE_PIXELS, InputError, check_depth, check_K, check_rgb
+from clon.runtime.nms import TAU_IOU, mask_nms
+from clon.runtime.proposals import Proposals
+
+SAM3_SCORE_THRESHOLD = 0.5  # SAM 3 reference: keep queries with sigmoid(logit) * sigmoid(presence) > 0.5
+DEFAULT_CHUNK = 2  # prompts per decoder call; 1-4 on CPU (memory grows ~1.2 GB per prompt at full size)
+PROMPT_SETS = ("generic", "generic+colour", "generic+top1", "generic+top1+colour", "full")
+WEIGHT_MODES = ("calibrated", "semantic", "equal")
+BOX_SOURCES = ("mask", "model")
+
+
+class ConfigError(ClonError):
+    """A detector setting that cannot work (unknown mode, weights that ignore every available cue...)."""
+
+
+@dataclass
+class DetectorConfig:
+    """Run-time knobs. Defaults: SAM 3 reference score 0.5; tau_iou 0.5 (paper gives none, see
+    ``clon.runtime.nms``); tau_match 0.2 (SAM-6D's confidence threshold; paper gives none)."""
+
+    score_threshold: float = SAM3_SCORE_THRESHOLD
+    tau_iou: float = TAU_IOU
+    tau_match: float = scoring.TAU_MATCH
+    chunk_size: int = DEFAULT_CHUNK
+    prompt_set: str = "full"
+    weights: str | tuple[float, float, float] = "calibrated"  # calibrated | semantic (1,0,0) | equal | (w_sem, w_app, w_geo)
+    top_k_sem: int = scoring.TOP_K_SEM
+    box_source: str = "mask"  # "mask": tight box of the proposal mask (CNOS/SAM-6D); "model": SAM 3's box
+    min_mask_area: int = 16  # px; smaller masks cannot fill one DINOv3 patch and are dropped before NMS
+    descriptor_batch: int = 16
+    compute_all_cues: bool = False  # also compute cues whose weight is 0 (analysis; slower)
+    max_image_pixels: int = MAX_IMAGE_PIXELS
+
+    def __post_init__(self) -> None:
+        if self.prompt_set not in PROMPT_SETS:
+            raise ConfigError(f"prompt_set {self.prompt_set!r} is not one of {', '.join(PROMPT_SETS)}")
+        if isinstance(self.weights, str):
+            if self.weights not in WEIGHT_MODES:
+                raise ConfigError(f"weights {self.weights!r} is not one of {', '.join(WEIGHT_MODES)} or a (w_sem, w_app, w_geo) triple")
+        else:
+            w = tuple(float(v) for v in self.weights)
+            if len(w) != 3 or any(v < 0 or not np.isfinite(v) for v in w) or sum(w) <= 0:
+                raise ConfigError(f"weights must be 3 non-negative numbers with a positive sum, got {self.weights}")
+            self.weights = w
+        if self.box_source not in BOX_SOURCES:
+            raise ConfigError(f"box_source {self.box_source!r} is not one of {BOX_SOURCES}")
+        for name in ("score_threshold", "tau_iou"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"{name} must be in [0, 1], got {v}")
+        if not np.isfinite(self.tau_match):
+            raise ConfigError(f"tau_match must be finite, got {self.tau_match}")
+        if int(self.chunk_size) < 1:
+            raise ConfigError(f"chunk_size must be >= 1, got {self.chunk_size}")
+        if int(self.top_k_sem) < 1:
+            raise ConfigError(f"top_k_sem must be >= 1, got {self.top_k_sem}")
+
+
+def select_prompts(prompts: list[dict], prompt_set: str) -> np.ndarray:
+    """Indices of the bundle prompts used by an ablation setting.
+
+    generic: obj_id -1; colour: each object's "[Colour] object" phrase; top1: each object's best-ranked
+    non-colour phrase; full: every prompt (Q = T_gen U union L_c).
+    """
+    if prompt_set not in PROMPT_SETS:
+        raise ConfigError(f"prompt_set {prompt_set!r} is not one of {', '.join(PROMPT_SETS)}")
+    if prompt_set == "full":
+        return np.arange(len(prompts), dtype=np.int64)
+    keep = set()
+    top1: dict[int, tuple[int, int]] = {}
+    for i, p in enumerate(prompts):
+        oid = int(p.get("obj_id", -1))
+        if oid == -1:
+            keep.add(i)
+        elif p.get("is_colour"):
+            if "colour" in prompt_set:
+                keep.add(i)
+        else:
+            rank = int(p.get("rank", 0))
+            if oid not in top1 or rank < top1[oid][0]:
+                top1[oid] = (rank, i)
+    if "top1" in prompt_set:
+        keep.update(i for _, i in top1.values())
+    return np.array(sorted(keep), dtype=np.int64)
+
+
+def _manifest_weights(manifest: dict) -> tuple[float, float, float]:
+    cues = manifest.get("cues") or {}
+    try:
+        w = tuple(float(cues[k]) for k in ("w_sem", "w_app", "w_geo"))
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError(f"bundle manifest 'cues' lacks w_sem/w_app/w_geo (got {sorted(cues)}); use weights='semantic'|'equal'|(w_sem, w_app, w_geo)") from None
+    if any(v < 0 or not np.isfinite(v) for v in w) or sum(w) <= 0:
+        raise ConfigError(f"bundle cue weights {w} are not non-negative with a positive sum")
+    return w
+
+
+def resolve_weights(spec, manifest: dict) -> tuple[float, float, float]:
+    if spec == "calibrated":
+        return _manifest_weights(manifest)
+    if spec == "semantic":
+        return (1.0, 0.0, 0.0)
+    if spec == "equal":
+        return (1 / 3, 1 / 3, 1 / 3)
+    return tuple(float(v) for v in spec)
+
+
+@dataclass
+class TemplateBank:
+    """Per-object template data the scores need, normalised once at load."""
+
+    obj_ids: np.ndarray  # int64 [C]
+    names: list[str]
+    cls: np.ndarray  # f32 [C,V,D] L2-normalised
+    patches: np.ndarray  # [C,V,Np,D] L2-normalised (stored dtype, f16 or f32)
+    patch_valid: np.ndarray  # bool [C,V,Np]
+    R: np.ndarray  # f64 [C,V,3,3]
+    model_points_mm: np.ndarray  # f32 [C,M,3]
+
+    @classmethod
+    def from_bundle(cls, bundle) -> "TemplateBank":
+        arrays = bundle.arrays
+        need = ("template_cls", "template_patches", "template_patch_valid", "template_R", "model_points_mm")
+        missing = [k for k in need if k not in arrays]
+        if missing:
+            raise ClonError(f"{bundle.path}: arrays.safetensors lacks {', '.join(missing)}")
+        objects = sorted(bundle.manifest.get("objects") or [], key=lambda o: int(o.get("index", 0)))
+        c = arrays["template_cls"].shape[0]
+        if len(objects) != c:
+            raise ClonError(f"{bundle.path}: manifest lists {len(objects)} objects but template_cls has {c}")
+        for k in need[1:]:
+            if arrays[k].shape[0] != c:
+                raise ClonError(f"{bundle.path}: {k} has {arrays[k].shape[0]} objects, template_cls has {c}")
+        patches = arrays["template_patches"]
+        norm = np.empty_like(patches)
+        for k in range(c):  # per object keeps the f32 temporary small
+            norm[k] = scoring.l2_normalise(patches[k]).astype(patches.dtype)
+        return cls(
+            obj_ids=np.array([int(o["obj_id"]) for o in objects], dtype=np.int64),
+            names=[str(o.get("name", o["obj_id"])) for o in objects],
+            cls=scoring.l2_normalise(arrays["template_cls"]),
+            patches=norm,
+            patch_valid=arrays["template_patch_valid"].astype(bool),
+            R=arrays["template_R"].astype(np.float64),
+            model_points_mm=arrays["model_points_mm"].astype(np.float32),
+        )
+
+
+class Detector:
+    """Bundle + sessions + config; call it on an image."""
+
+    def __init__(self, bundle, descriptor: DescriptorExtractor, config: DetectorConfig | None = None,
+                 proposer=None, proposal_source: Callable[[np.ndarray], Proposals] | None = None,
+                 session_options=None):
+        self.bundle = bundle
+        self.config = config or DetectorConfig()
+        self.descriptor = descriptor
+        self.descriptor.batch_size = int(self.config.descriptor_batch)
+        self.proposer = proposer
+        self.proposal_source = proposal_source
+        self.session_options = session_options
+        if proposer is None and proposal_source is None:
+            raise ConfigError("the detector needs SAM 3 (a proposer) or a proposal_source")
+        self.templates = TemplateBank.from_bundle(bundle)
+        self.prompts: list[dict] = [dict(p) for p in bundle.manifest.get("prompts") or []]
+        self.weights = resolve_weights(self.config.weights, bundle.manifest)
+        self.random_weights = bool(getattr(bundle, "random_weights", False))
+        self._extra_prompt_ids: list[int] = []
+        self._text_encoder = None
+
+    @classmethod
+    def from_bundle(cls, path, config: DetectorConfig | None = None, session_options=None,
+                    proposal_source: Callable[[np.ndarray], Proposals] | None = None, cache_dir=None) -> "Detector":
+        """Open a bundle file (or an already-read ``Bundle``) and build its sessions."""
+        from clon.artifacts.bundle import read_bundle
+
+        bundle = read_bundle(path, cache_dir=cache_dir) if isinstance(path, (str, Path)) else path
+        descriptor = DescriptorExtractor.from_bundle(bundle, session_options)
+        proposer = None
+        if proposal_source is None:
+            graphs = bundle.manifest.get("graphs", {})
+            missing = [g for g in ("sam3_vision", "sam3_decoder", "sam3_mask") if g not in graphs]
+            if missing:
+                raise ConfigError(f"{bundle.path}: bundle has no SAM 3 graphs ({', '.join(missing)} missing); "
+                                  "pass a proposal_source or export the bundle with SAM 3")
+            from clon.runtime.proposals import Sam3Proposer
+
+            proposer = Sam3Proposer.from_bundle(bundle, session_options)
+        return cls(bundle, descriptor, config, proposer, proposal_source, session_options)
+
+    # ------------------------------------------------------------------ prompts
+
+    @property
+    def prompt_ids(self) -> np.ndarray:
+        """Prompts decoded for every image: the ablation's selection plus phrases added at run time."""
+        base = select_prompts(self.prompts[: len(self.prompts) - len(self._extra_prompt_ids)], self.config.prompt_set)
+        return np.concatenate([base, np.asarray(self._extra_prompt_ids, dtype=np.int64)])
+
+    def add_prompt(self, text: str, obj_id: int = -1) -> int:
+        """Add a phrase at run time (robot side), embedded with the bundle's text graph + tokenizer.
+
+        It is decoded for every later image whatever the prompt_set. Returns its prompt id.
+        """
+        text = str(text).strip()
+        if not text:
+            raise InputError("add_prompt: the phrase is empty")
+        if obj_id != -1 and obj_id not in set(self.templates.obj_ids.tolist()):
+            raise InputError(f"add_prompt: object id {obj_id} is not in the bundle (ids {self.templates.obj_ids.tolist()})")
+        if self.proposer is None or not hasattr(self.proposer, "add_prompts"):
+            raise ConfigError("add_prompt needs the bundle's SAM 3 proposer (not available with a proposal_source)")
+        if self._text_encoder is None:
+            from clon.runtime.text import TextEncoder
+
+            self._text_encoder = TextEncoder.from_bundle(self.bundle, self.session_options)
+        features, mask = self._text_encoder.embed([text])
+        ids = list(self.proposer.add_prompts(features, mask))
+        if ids[0] != len(self.prompts):
+            raise ClonError(f"add_prompt: proposer gave prompt id {ids[0]}, expected {len(self.prompts)}")
+        self.prompts.append({"text": text, "obj_id": int(obj_id), "rank": -1, "is_colour": False, "added": True})
+        self._extra_prompt_ids.append(ids[0])
+        return ids[0]
+
+    # ------------------------------------------------------------------ detection
+
+    def _proposals(self, rgb: np.ndarray, timings: dict) -> Proposals:
+        if self.proposal_source is not None:
+            t0 = time.perf_counter()
+            props = self.proposal_source(rgb)
+            timings["proposals"] = time.perf_counter() - t0
+            where = "proposal_source"
+        else:
+            props, t = self.proposer.propose(rgb, self.prompt_ids, int(self.config.chunk_size), float(self.config.score_threshold))
+            timings.update({k: float(v) for k, v in t.items()})
+            where = "SAM 3 proposer"
+        h, w = rgb.shape[:2]
+        n = len(props.scores)
+        if props.masks.shape != (n, h, w) or props.boxes_xyxy.shape != (n, 4) or props.prompt_ids.shape != (n,):
+            raise ClonError(
+                f"{where}: inconsistent proposals: masks {props.masks.shape} (want [{n},{h},{w}]), "
+                f"boxes {props.boxes_xyxy.shape}, scores {props.scores.shape}, prompt_ids {props.prompt_ids.shape}"
+            )
+        return props
+
+    def __call__(self, rgb, depth_mm=None, K=None) -> Detections:
+        return self.detect(rgb, depth_mm, K)
+
+    def detect(self, rgb, depth_mm=None, K=None) -> Detections:
+        cfg = self.config
+        t_start = time.perf_counter()
+        rgb = check_rgb(rgb, max_pixels=cfg.max_image_pixels)
+        hw = rgb.shape[:2]
+        if depth_mm is not None:
+            if K is None:
+                raise InputError("depth was given without camera intrinsics K (needed to back-project it)")
+            depth_mm = check_depth(depth_mm, hw)
+            K = check_K(K)
+        use_geo_img = depth_mm is not None
+        avail_img = np.array([True, True, use_geo_img])
+        w = np.asarray(self.weights, dtype=np.float64)
+        if not np.any(w[avail_img] > 0):
+            raise ConfigError(f"weights {tuple(self.weights)} put no weight on the cues available for this image "
+                              f"({'RGB-D' if use_geo_img else 'RGB only: no geometry'})")
+        timings: dict[str, float] = {k: 0.0 for k in TIMING_KEYS}
+        props = self._proposals(rgb, timings)
+        counts = {"prompts": int(len(self.prompt_ids)) if self.proposer is not None else 0, "proposals": len(props)}
+
+        t0 = time.perf_counter()
+        masks = np.asarray(props.masks, dtype=bool)
+        areas = masks.sum(axis=(1, 2)) if masks.ndim == 3 else np.zeros(0, np.int64)
+        big = np.flatnonzero(areas >= cfg.min_mask_area)
+        props = props.select(big)
+        masks = masks[big]
+        keep = mask_nms(masks, props.scores, cfg.tau_iou)
+        props = props.select(keep)
+        masks = masks[keep]
+        timings["nms"] = time.perf_counter() - t0
+        counts["proposals_nms"] = len(props)
+
+        base = dict(prompt_texts=[p.get("text", "") for p in self.prompts], weights=tuple(self.weights), random_weights=self.random_weights)
+        if len(props) == 0:
+            counts["detections"] = 0
+            timings["total"] = time.perf_counter() - t_start
+            return Detections.empty(hw, timings=timings, counts=counts, **base)
+
+        boxes = mask_boxes(masks) if cfg.box_source == "mask" else np.asarray(props.boxes_xyxy, dtype=np.float32)
+        q_cls, q_patches, q_valid = self.descriptor.describe(rgb, masks, boxes)
+        timings.update(self.descriptor.last_timings)
+
+        t0 = time.perf_counter()
+        tb = self.templates
+        n, c = len(props), len(tb.obj_ids)
+        s_sem, best = scoring.semantic_scores(q_cls, tb.cls, cfg.top_k_sem)
+        avail = np.tile(avail_img, (n, 1))
+        s_app = s_geo = None
+        if w[1] > 0 or cfg.compute_all_cues:
+            q_norm = scoring.l2_normalise(q_patches)
+            s_app = scoring.appearance_scores(q_norm, q_valid, tb.patches, tb.patch_valid, best)
+            avail[:, 1] = q_valid.any(axis=1)  # no valid patch (tiny mask): no appearance evidence
+        if use_geo_img and (w[2] > 0 or cfg.compute_all_cues):
+            t_mm, ok = scoring.depth_centroids(masks, depth_mm, K)
+            s_geo = scoring.geometric_scores(boxes, t_mm, ok, best, tb.R, tb.model_points_mm, K, hw)
+            avail[:, 2] = ok
+        w_bar = scoring.renormalised_weights(self.weights, avail)
+        s_final = scoring.fuse(s_sem, s_app, s_geo, w_bar)
+        obj_idx, score, matched = scoring.assign(s_final, cfg.tau_match)
+        timings["scoring"] = time.perf_counter() - t0
+
+        sel = np.flatnonzero(matched)
+        sel = sel[np.argsort(-score[sel], kind="stable")]
+        rows = np.arange(n)
+
+        def cue(arr, j):
+            if arr is None:
+                return np.full(len(sel), np.nan, np.float32)
+            v = arr[rows, obj_idx][sel].astype(np.float32)
+            return np.where(avail[sel, j], v, np.nan).astype(np.float32)
+
+        counts["detections"] = int(len(sel))
+        dets = Detections(
+            boxes_xyxy=boxes[sel].astype(np.float32),
+            masks=masks[sel],
+            scores=score[sel].astype(np.float32),
+            object_ids=tb.obj_ids[obj_idx[sel]],
+            object_names=[tb.names[i] for i in obj_idx[sel]],
+            s_sem=cue(s_sem, 0),
+            s_app=cue(s_app, 1),
+            s_geo=cue(s_geo, 2),
+            proposal_scores=np.asarray(props.scores, np.float32)[sel],
+            prompt_ids=np.asarray(props.prompt_ids, np.int32)[sel],
+            timings=timings,
+            counts=counts,
+            image_hw=hw,
+            **base,
+        )
+        timings["total"] = time.perf_counter() - t_start
+        return dets

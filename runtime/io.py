@@ -1,0 +1,267 @@
+"""Reading and checking what a user hands the detector: RGB image, depth map, camera intrinsics.
+
+Every bad input becomes a named ``InputError`` (a ``ClonError``) that says which file/array, what was
+expected and what was found. Documented conversions (and only these) happen silently:
+
+* grayscale image (1 channel, e.g. ITODD) -> replicated to 3 channels;
+* RGBA / BGRA image -> alpha dropped;
+* 16-bit image file -> 8 bit by ``v >> 8`` (files only; arrays must already be uint8);
+* depth NaN / inf / <= 0 -> 0 = "no measurement" (sensors write NaN for holes);
+* depth files: uint16 PNG/TIFF times ``depth_scale`` (BOP: depth * depth_scale = mm); ``.npy``
+  float arrays need their unit given (``depth_units`` 'mm' or 'm').
+
+Units everywhere inside the runtime: depth in millimetres, K a 3 x 3 OpenCV matrix in pixels.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from clon.errors import ClonError
+
+MAX_IMAGE_PIXELS = 50_000_000  # ~ 8k x 6k; far beyond any model input (SAM 3: 1008^2), refuse rather than thrash
+MIN_IMAGE_SIDE = 16
+# A depth map in millimetres of a table-top / bin scene has a median of 200 - 5000; a median below this
+# is almost surely metres passed as millimetres (the detector would then be off by 1000x).
+MIN_PLAUSIBLE_MEDIAN_DEPTH_MM = 20.0
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+
+
+class InputError(ClonError):
+    """An image, depth map or camera file/array the detector cannot use as given."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# RGB
+# ----------------------------------------------------------------------------------------------------
+
+
+def check_rgb(rgb, name: str = "image", max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Validate an in-memory RGB image: uint8 [H,W,3] (gray [H,W] is replicated, a 4th channel dropped)."""
+    if not isinstance(rgb, np.ndarray):
+        raise InputError(f"{name}: expected a numpy array uint8 [H,W,3], got {type(rgb).__name__}")
+    if rgb.dtype != np.uint8:
+        raise InputError(
+            f"{name}: expected dtype uint8 (0-255), got {rgb.dtype}; convert first, e.g. "
+            "(img * 255).round().astype(np.uint8) for floats in [0,1] or (img >> 8).astype(np.uint8) for uint16"
+        )
+    if rgb.ndim == 2:
+        rgb = np.repeat(rgb[..., None], 3, axis=2)
+    elif rgb.ndim == 3 and rgb.shape[2] == 1:
+        rgb = np.repeat(rgb, 3, axis=2)
+    elif rgb.ndim == 3 and rgb.shape[2] == 4:
+        rgb = rgb[..., :3]
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise InputError(f"{name}: expected [H,W,3] (or gray [H,W]), got shape {rgb.shape}")
+    h, w = rgb.shape[:2]
+    if min(h, w) < MIN_IMAGE_SIDE:
+        raise InputError(f"{name}: image of {w}x{h} px is too small (need both sides >= {MIN_IMAGE_SIDE})")
+    if h * w > max_pixels:
+        raise InputError(
+            f"{name}: image of {w}x{h} = {h * w / 1e6:.1f} MP exceeds the limit of {max_pixels / 1e6:.0f} MP; "
+            "downscale it (the models see at most ~1 MP anyway)"
+        )
+    return np.ascontiguousarray(rgb)
+
+
+def read_image(path: str | os.PathLike, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Read an image file as RGB uint8 [H,W,3] (conversions: see the module docstring)."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: image file not found")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: image file is empty (0 bytes)")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{path}: not a readable image (corrupt or unsupported format)")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise InputError(f"{path}: image pixels of type {img.dtype} are not supported (expected 8- or 16-bit)")
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = img[..., ::-1]  # OpenCV decodes BGR
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., [2, 1, 0]]
+    return check_rgb(np.ascontiguousarray(img), name=str(path), max_pixels=max_pixels)
+
+
+def decode_image_bytes(data: bytes, name: str = "request image", max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Same as ``read_image`` for encoded bytes (PNG/JPEG...), used by the server."""
+    import cv2
+
+    if not data:
+        raise InputError(f"{name}: empty image")
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{name}: not a readable image (corrupt or unsupported format)")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = img[..., ::-1]
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., [2, 1, 0]]
+    return check_rgb(np.ascontiguousarray(img), name=name, max_pixels=max_pixels)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Depth
+# ----------------------------------------------------------------------------------------------------
+
+
+def check_depth(depth_mm, image_hw: tuple[int, int], name: str = "depth") -> np.ndarray:
+    """Validate a depth map in millimetres: float/uint16 [H,W] of the image's size -> float32 mm.
+
+    Non-finite and negative values become 0 (no measurement). A map whose median valid value is below
+    ``MIN_PLAUSIBLE_MEDIAN_DEPTH_MM`` is refused as "probably metres" instead of giving silent garbage.
+    """
+    if not isinstance(depth_mm, np.ndarray):
+        raise InputError(f"{name}: expected a numpy array [H,W] in millimetres, got {type(depth_mm).__name__}")
+    d = depth_mm
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise InputError(f"{name}: expected a single-channel map [H,W], got shape {depth_mm.shape}")
+    if d.dtype == np.bool_ or not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)):
+        raise InputError(f"{name}: expected a numeric depth map, got dtype {d.dtype}")
+    if tuple(d.shape) != tuple(image_hw):
+        raise InputError(f"{name}: depth is {d.shape[1]}x{d.shape[0]} px but the image is {image_hw[1]}x{image_hw[0]} px (register/resize the depth to the colour image)")
+    d = d.astype(np.float32)
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    valid = d[d > 0]
+    if valid.size and float(np.median(valid)) < MIN_PLAUSIBLE_MEDIAN_DEPTH_MM:
+        raise InputError(
+            f"{name}: median depth {float(np.median(valid)):.3g} is implausible for millimetres "
+            f"(< {MIN_PLAUSIBLE_MEDIAN_DEPTH_MM:g}); is it in metres? multiply by 1000 (or pass depth units 'm')"
+        )
+    return d
+
+
+def read_depth(path: str | os.PathLike, image_hw: tuple[int, int], depth_scale: float | None = None, units: str | None = None) -> np.ndarray:
+    """Read a depth file as float32 millimetres.
+
+    uint16 PNG/TIFF: ``mm = value * depth_scale`` (BOP; ``depth_scale`` defaults to 1.0, i.e. the
+    file is in mm). ``.npy``: a float/int array whose unit must be given with ``units`` ('mm' or 'm').
+    An 8-bit or colour depth image is refused (it cannot hold metric depth).
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: depth file not found")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: depth file is empty (0 bytes)")
+    if units not in (None, "mm", "m"):
+        raise InputError(f"depth units must be 'mm' or 'm', got {units!r}")
+    if path.suffix.lower() == ".npy":
+        try:
+            d = np.load(path, allow_pickle=False)
+        except Exception as exc:
+            raise InputError(f"{path}: not a readable .npy array ({exc})") from None
+        if units is None:
+            raise InputError(f"{path}: a .npy depth map needs its unit: pass depth units 'mm' or 'm'")
+        d = np.asarray(d, dtype=np.float32) * (1000.0 if units == "m" else 1.0)
+        if depth_scale is not None:
+            d = d * float(depth_scale)
+        return check_depth(d, image_hw, name=str(path))
+    raw = cv2.imdecode(np.fromfile(str(path), dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise InputError(f"{path}: not a readable depth image (corrupt or unsupported format)")
+    if raw.ndim != 2:
+        raise InputError(f"{path}: depth image must be single-channel, got shape {raw.shape}")
+    if raw.dtype == np.uint8:
+        raise InputError(f"{path}: 8-bit depth image cannot hold metric depth; expected uint16 (BOP: value * depth_scale = mm) or float")
+    scale = 1.0 if depth_scale is None else float(depth_scale)
+    if not math.isfinite(scale) or scale <= 0:
+        raise InputError(f"{path}: depth_scale must be a positive number, got {depth_scale!r}")
+    d = raw.astype(np.float32) * scale * (1000.0 if units == "m" else 1.0)
+    return check_depth(d, image_hw, name=str(path))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Camera intrinsics
+# ----------------------------------------------------------------------------------------------------
+
+
+def check_K(K, name: str = "K") -> np.ndarray:
+    """3 x 3 OpenCV intrinsics (9 numbers accepted too): finite, fx, fy > 0, last row (0, 0, 1)."""
+    try:
+        k = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: intrinsics must be numbers, got {K!r:.80}") from None
+    if k.size != 9:
+        raise InputError(f"{name}: intrinsics must be a 3x3 matrix (or 9 numbers), got shape {k.shape}")
+    k = k.reshape(3, 3)
+    if not np.all(np.isfinite(k)):
+        raise InputError(f"{name}: intrinsics contain NaN or inf: {k.tolist()}")
+    if k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise InputError(f"{name}: fx and fy must be positive, got fx={k[0, 0]}, fy={k[1, 1]}")
+    if not np.allclose(k[2], [0, 0, 1]):
+        raise InputError(f"{name}: last row of K must be [0, 0, 1], got {k[2].tolist()}")
+    return k
+
+
+def parse_camera(raw, name: str, image_id: int | None = None) -> tuple[np.ndarray, float | None]:
+    """(K, depth_scale or None) from one of the camera JSON forms.
+
+    Accepted: ``{"cam_K": [9]}`` / ``{"K": [[3x3]]}`` / ``{"fx","fy","cx","cy"}`` (BOP camera.json),
+    each with an optional ``depth_scale``; or a BOP ``scene_camera.json`` ``{"<image_id>": {...}}``
+    (needs ``image_id`` unless it holds a single image).
+    """
+    if not isinstance(raw, dict):
+        raise InputError(f"{name}: camera file must hold a JSON object, got {type(raw).__name__}")
+    if not any(k in raw for k in ("cam_K", "K", "fx")):
+        keys = [k for k in raw if str(k).lstrip("-").isdigit()]
+        if not keys:
+            raise InputError(f"{name}: no 'cam_K', 'K' or 'fx/fy/cx/cy' and no image-id keys (BOP scene_camera.json) found; keys: {list(raw)[:8]}")
+        if image_id is None:
+            if len(keys) != 1:
+                raise InputError(f"{name}: scene_camera.json holds {len(keys)} images; say which (image id)")
+            key = keys[0]
+        else:
+            key = str(int(image_id))
+            if key not in raw:
+                raise InputError(f"{name}: no entry for image id {image_id} (has {len(keys)} images, e.g. {keys[:5]})")
+        return parse_camera(raw[key], f"{name}[{key}]")
+    if "cam_K" in raw:
+        K = check_K(raw["cam_K"], f"{name}: cam_K")
+    elif "K" in raw:
+        K = check_K(raw["K"], f"{name}: K")
+    else:
+        missing = [k for k in ("fx", "fy", "cx", "cy") if k not in raw]
+        if missing:
+            raise InputError(f"{name}: missing {missing} for the intrinsics")
+        K = check_K([[raw["fx"], 0, raw["cx"]], [0, raw["fy"], raw["cy"]], [0, 0, 1]], name)
+    ds = raw.get("depth_scale")
+    if ds is not None:
+        if not isinstance(ds, (int, float)) or isinstance(ds, bool) or not math.isfinite(ds) or ds <= 0:
+            raise InputError(f"{name}: depth_scale must be a positive number, got {ds!r}")
+        ds = float(ds)
+    return K, ds
+
+
+def read_camera(path: str | os.PathLike, image_id: int | None = None) -> tuple[np.ndarray, float | None]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: camera file not found")
+    try:
+        raw = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    return parse_camera(raw, str(path), image_id)
+
+
+def list_images(folder: str | os.PathLike) -> list[Path]:
+    """Image files of a folder, sorted by name."""
+    folder = Path(folder)
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise InputError(f"{folder}: no image files ({', '.join(IMAGE_EXTS)}) in this folder")
+    return files

@@ -1,0 +1,116 @@
+"""A toy DINOv3-shaped descriptor graph and toy bundles, for tests and demos without any model weights.
+
+The graph has the ``dinov3`` contract (``pixel_values`` [B,3,224,224] -> ``cls_token`` [B,D],
+``patch_tokens`` [B,196,D]) built from a fixed random 16 x 16 patch embedding + tanh, so it is
+deterministic, fast (~1 ms per crop) and colour/texture sensitive — enough to tell objects apart in
+end-to-end tests. ``onnx`` is imported only inside (it is not needed to *run* a bundle).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def toy_dinov3_graph(path: str | os.PathLike, dim: int = 32, size: int = 224, patch: int = 16, seed: int = 0) -> Path:
+    """Write the toy descriptor graph to ``path`` and return it."""
+    import json
+
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    g = size // patch
+    w = (rng.standard_normal((dim, 3, patch, patch)) / np.sqrt(3 * patch * patch)).astype(np.float32)
+    b = (0.1 * rng.standard_normal(dim)).astype(np.float32)
+    nodes = [
+        helper.make_node("Conv", ["pixel_values", "W", "B"], ["conv"], kernel_shape=[patch, patch], strides=[patch, patch]),
+        helper.make_node("Tanh", ["conv"], ["act"]),
+        helper.make_node("Reshape", ["act", "shape"], ["flat"]),
+        helper.make_node("Transpose", ["flat"], ["patch_tokens"], perm=[0, 2, 1]),
+        helper.make_node("ReduceMean", ["patch_tokens", "axes"], ["cls_token"], keepdims=0),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "toy_dinov3",
+        [helper.make_tensor_value_info("pixel_values", TensorProto.FLOAT, ["B", 3, size, size])],
+        [
+            helper.make_tensor_value_info("cls_token", TensorProto.FLOAT, ["B", dim]),
+            helper.make_tensor_value_info("patch_tokens", TensorProto.FLOAT, ["B", g * g, dim]),
+        ],
+        [
+            numpy_helper.from_array(w, "W"),
+            numpy_helper.from_array(b, "B"),
+            numpy_helper.from_array(np.array([0, dim, g * g], np.int64), "shape"),
+            numpy_helper.from_array(np.array([1], np.int64), "axes"),
+        ],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 9
+    prep = {"size": size, "patch": patch, "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225], "resize": "bilinear-antialias"}
+    for k, v in {"clon.graph": "dinov3", "clon.preprocessing": json.dumps(prep), "clon.toy": "true"}.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.checker.check_model(model)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+    return path
+
+
+def toy_bundle(
+    out_path: str | os.PathLike,
+    templates: list,
+    names: list[str],
+    obj_ids: list[int],
+    model_points_mm: np.ndarray,
+    weights: tuple[float, float, float] = (0.6, 0.2, 0.2),
+    prompts: list[dict] | None = None,
+    work_dir: str | os.PathLike | None = None,
+    dim: int = 32,
+) -> Path:
+    """Pack a bundle from per-object ``Templates`` (rgb, mask, R, t_mm) with the toy descriptor graph.
+
+    No SAM 3 graphs: run it with a ``proposal_source``. ``random_weights`` is true in the manifest.
+    """
+    import tempfile
+
+    from clon.artifacts.bundle import write_bundle
+    from clon.runtime.descriptors import DescriptorExtractor
+    from clon.runtime.sessions import make_session
+
+    work = Path(work_dir or tempfile.mkdtemp(prefix="clon-toy-"))
+    graph = toy_dinov3_graph(work / "dinov3.onnx", dim=dim)
+    ext = DescriptorExtractor(make_session(graph))
+    cls, patches, valid = zip(*(ext.describe_templates(t) for t in templates))
+    if prompts is None:
+        prompts = [{"text": "object", "obj_id": -1, "rank": -1, "is_colour": False}]
+        for oid, name in zip(obj_ids, names):
+            prompts.append({"text": name, "obj_id": oid, "rank": 0, "is_colour": False})
+    arrays = {
+        "template_cls": np.stack(cls).astype(np.float32),
+        "template_patches": np.stack(patches).astype(np.float16),
+        "template_patch_valid": np.stack(valid).astype(np.uint8),
+        "template_R": np.stack([t.R for t in templates]).astype(np.float64),
+        "template_t_mm": np.stack([t.t_mm for t in templates]).astype(np.float64),
+        "model_points_mm": np.asarray(model_points_mm, np.float32),
+        "bbox_size_mm": np.ptp(np.asarray(model_points_mm, np.float64), axis=1),
+        "diameter_mm": np.ptp(np.asarray(model_points_mm, np.float64), axis=1).max(axis=1),
+    }
+    w_sem, w_app, w_geo = weights
+    manifest = {
+        "schema": 1,
+        "clon_version": "toy",
+        "random_weights": True,
+        "models": {"dinov3": {"source": "toy", "random_weights": True}},
+        "precision": "fp32",
+        "graphs": {"dinov3": {"member": "models/dinov3.onnx", "external_data": []}},
+        "preprocessing": {"dinov3": {"size": 224, "patch": 16, "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]}},
+        "objects": [{"obj_id": int(o), "name": n, "index": i} for i, (o, n) in enumerate(zip(obj_ids, names))],
+        "prompts": prompts,
+        "cues": {"s_dis": 0.5, "e_app": 0.2, "g_dis": 0.5, "w_sem": w_sem, "w_app": w_app, "w_geo": w_geo, "lambda_sem": 3.0, "tau_app": 0.25},
+        "parity": {},
+    }
+    return write_bundle(out_path, manifest, {"models/dinov3.onnx": graph}, arrays)

@@ -1,0 +1,64 @@
+"""Overlay PNG for people: masks (translucent), boxes, object names and scores."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from clon.artifacts.bop import write_bytes_atomic
+
+MASK_ALPHA = 0.45
+
+
+def colour_for(obj_id: int) -> tuple[int, int, int]:
+    """A stable, well-separated RGB colour per object id (golden-ratio hue steps)."""
+    import colorsys
+
+    h = (int(obj_id) * 0.618033988749895) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(h, 0.85, 1.0)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def draw_overlay(rgb: np.ndarray, dets, title: str | None = None) -> np.ndarray:
+    """RGB uint8 image with the detections drawn on it (lowest score first, so the best is on top)."""
+    import cv2
+
+    out = rgb.astype(np.float32).copy()
+    order = np.argsort(dets.scores, kind="stable")
+    for i in order:
+        col = np.asarray(colour_for(int(dets.object_ids[i])), dtype=np.float32)
+        m = dets.masks[i]
+        out[m] = out[m] * (1 - MASK_ALPHA) + col * MASK_ALPHA
+    img = np.ascontiguousarray(out.clip(0, 255).astype(np.uint8))
+    for i in order:
+        col = colour_for(int(dets.object_ids[i]))
+        x0, y0, x1, y1 = (int(round(float(v))) for v in dets.boxes_xyxy[i])
+        cv2.rectangle(img, (x0, y0), (x1, y1), col, 2)
+        label = f"{dets.object_names[i]} {float(dets.scores[i]):.2f}"
+        (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        ty = max(y0, th + base + 2)
+        cv2.rectangle(img, (x0, ty - th - base - 2), (x0 + tw + 4, ty), col, -1)
+        cv2.putText(img, label, (x0 + 2, ty - base), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    banner = title or ""
+    if getattr(dets, "random_weights", False):
+        banner = (banner + "  " if banner else "") + "RANDOM WEIGHTS - detections are meaningless"
+    if banner:
+        cv2.putText(img, banner, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(img, banner, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def write_overlay(path: str | os.PathLike, rgb: np.ndarray, dets, title: str | None = None) -> Path:
+    """Draw and write the overlay PNG atomically."""
+    import cv2
+
+    img = draw_overlay(rgb, dets, title)
+    ok, buf = cv2.imencode(".png", img[..., ::-1])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(path, buf.tobytes())
+    return path

@@ -1,0 +1,36 @@
+"""Shared pytest fixtures. Keep each fixture small and documented; heavy imports go inside fixtures."""
+
+from __future__ import annotations
+
+import pytest
+
+
+# ------------------------------------------------------------------------------------------- export
+@pytest.fixture(scope="session")
+def tiny_models():
+    """Tiny random-weight SAM 3 + DINOv3 (real architectures), built once per test session (~3 s)."""
+    from clon.export.models import build_random_dinov3, build_random_sam3
+
+    return build_random_sam3("tiny"), build_random_dinov3("tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_export(tiny_models, tmp_path_factory):
+    """The five tiny fp32 graphs + tokenizer.json (``ExportedGraphs``), exported once per session (~35 s).
+
+    A small attention chunk (16 of 64 tokens) so the chunked-attention path is exercised.
+    """
+    from clon.export.onnx_export import export_all
+
+    sam3, dinov3 = tiny_models
+    return export_all(sam3, dinov3, tmp_path_factory.mktemp("tiny_export"), precision="fp32", attn_chunk=16,
+                      verbose=False)
+
+
+@pytest.fixture(scope="session")
+def tiny_sessions(tiny_export):
+    """onnxruntime sessions of the tiny graphs (2 threads, as on the target CPU)."""
+    from clon.runtime.sessions import SessionOptions, make_session
+
+    opts = SessionOptions(threads=2)
+    return {name: make_session(path, opts) for name, path in tiny_export.graphs.items()}

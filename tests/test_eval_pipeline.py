@@ -1,0 +1,115 @@
+"""Pipeline-correctness check without foundation weights, Ray scale-out, resume, and `clon eval`.
+
+Bar (measured on this set: segm AP 1.000, bbox AP 0.911, shuffled ids 0.000): the oracle proposals ARE the GT
+visible masks, so every correctly labelled proposal has mask IoU 1. The colour-histogram descriptor
+separates the four object colours (class-token cosine ~0 across colours, ~1 within), and the grey
+distractors match no object well. Segm AP below 0.9 therefore means a bug somewhere in
+scoring -> assignment -> BOP JSON -> evaluator. Box AP is lower by construction (amodal GT boxes vs
+boxes of visible masks, and BOP's ``xmax - xmin`` box width vs the mask box's ``+1`` cost the 0.95
+IoU threshold on 20-40 px objects), so its bar is 0.8. Shuffled object ids must fall below 0.1.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from clon import cli
+from clon.artifacts import bop
+from clon.benchmarks import evaluation as ev
+from clon.benchmarks import oracle, scaleout, synth
+
+SEGM_BAR, BBOX_BAR, BROKEN_MAX = 0.9, 0.8, 0.1
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("oracle")
+    models = synth.write_models_folder(root / "models", synth.coloured_primitives(4))
+    ds_dir = synth.synthesize(models, root / "prim", synth.SynthConfig(scenes=2, images_per_scene=2, seed=1, width=320,
+                              height=240, objects_per_scene=(4, 6), distractors=2), progress=False)
+    bundle = oracle.build_oracle_bundle(models, root / "oracle.clon", root)
+    spec = scaleout.RunSpec(dataset=str(ds_dir), factory="clon.benchmarks.oracle:oracle_detector", bundle=str(bundle), threads=1)
+    ds = bop.BopDataset(ds_dir)
+    es = ev.load_eval_set(ds)
+    recs = scaleout.run_local(spec, es.images, root / "work_local", progress=False)
+    return dict(root=root, ds_dir=ds_dir, spec=spec, es=es, records=recs)
+
+
+def _strip_time(records):
+    return [{k: v for k, v in r.items() if k != "time"} for r in records]
+
+
+def test_colour_graph_has_known_behaviour(tmp_path):
+    sess = ort.InferenceSession(str(oracle.colour_descriptor_graph(tmp_path / "g.onnx")), providers=["CPUExecutionProvider"])
+    img = np.zeros((3, 224, 224, 3), np.float32)
+    img[0, 40:120, 40:120] = (0.8, 0.1, 0.1)  # red
+    img[1, 40:120, 40:120] = (0.4, 0.05, 0.05)  # the same red in shadow
+    img[2, 40:120, 40:120] = (0.1, 0.7, 0.1)  # green
+    x = ((img - oracle.IMAGENET_MEAN) / np.array(oracle.IMAGENET_STD)).transpose(0, 3, 1, 2).astype(np.float32)
+    cls, patches = sess.run(["cls_token", "patch_tokens"], {"pixel_values": x})
+    assert cls.shape == (3, 15) and patches.shape == (3, 196, 15)
+    c = cls / np.linalg.norm(cls, axis=1, keepdims=True)
+    assert c[0] @ c[1] > 0.99 and c[0] @ c[2] < 0.05
+    assert np.abs(patches[0, 0]).max() == 0  # black (masked-out) patch: no colour evidence
+    assert patches[0, 3 * 14 + 3].sum() == pytest.approx(1.0, abs=1e-4)  # fully red patch: unit histogram
+
+
+def test_oracle_pipeline_reaches_bar_and_broken_variant_fails(setup, tmp_path):
+    es, recs = setup["es"], setup["records"]
+    assert len({r["category_id"] for r in recs}) == 4
+    path = bop.write_results(tmp_path / bop.results_filename("oracle", "prim"), recs)
+    back = bop.read_results(path)
+    rep = ev.evaluate(es, back, method="oracle")
+    print(f"oracle: segm AP {rep.segm.ap:.3f}, bbox AP {rep.bbox.ap:.3f}, {len(recs)} detections, {len(es.gts)} GT")
+    assert rep.segm.ap >= SEGM_BAR and rep.bbox.ap >= BBOX_BAR
+    rec, tot = rep.visib_total
+    assert rec == tot == len(es.gts)
+    broken = ev.evaluate(es, oracle.shuffle_object_ids(back, es.obj_ids), method="broken")
+    assert broken.segm.ap <= BROKEN_MAX and broken.bbox.ap <= BROKEN_MAX
+
+
+def test_ray_equals_single_process(setup):
+    work = setup["root"] / "work_ray"
+    ray_recs = scaleout.run_ray(setup["spec"], setup["es"].images, work, num_workers=2, progress=False)
+    assert _strip_time(ray_recs) == _strip_time(setup["records"])
+    assert len(list(work.glob("*_*.json"))) == len(setup["es"].images)
+
+
+def test_resume_recomputes_only_missing_images(setup, tmp_path):
+    work = setup["root"] / "work_local"
+    victim = scaleout.image_file(work, *setup["es"].images[1])
+    victim.unlink()
+    calls = []
+    inner = scaleout.build(setup["spec"])
+
+    def counting(ds, scene_id, im_id):
+        calls.append((scene_id, im_id))
+        return inner(ds, scene_id, im_id)
+
+    again = scaleout.run_local(setup["spec"], setup["es"].images, work, progress=False, fn=counting)
+    assert calls == [setup["es"].images[1]]
+    assert _strip_time(again) == _strip_time(setup["records"])
+    other = scaleout.RunSpec(**{**setup["spec"].__dict__, "config": {"weights": "semantic"}})
+    with pytest.raises(scaleout.RunError, match="holds results of a different run"):
+        scaleout.run_local(other, setup["es"].images, work, progress=False)
+
+
+def test_cli_eval_results_file_empty_and_malformed(setup, tmp_path, capsys):
+    res = bop.write_results(tmp_path / "in.json", setup["records"])
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--dataset", str(setup["ds_dir"]), "--results", str(res), "--out", str(out), "--quiet"]) == 0
+    scores = json.loads((out / "scores_clon_prim.json").read_text())
+    assert scores["segm"]["ap"] >= SEGM_BAR and (out / "scores_clon_prim_visib.png").is_file()
+    assert "| segm |" in (out / "scores_clon_prim.md").read_text()
+    empty = bop.write_results(tmp_path / "empty.json", [])
+    assert cli.main(["eval", "--dataset", str(setup["ds_dir"]), "--results", str(empty), "--out", str(out), "--quiet"]) == 0
+    assert "warning: the result set is empty" in capsys.readouterr().err
+    assert json.loads((out / "scores_clon_prim.json").read_text())["bbox"]["ap"] == 0.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{**setup["records"][0], "score": 1}]))
+    assert cli.main(["eval", "--dataset", str(setup["ds_dir"]), "--results", str(bad), "--out", str(out)]) == 2
+    assert "results entry 0: 'score' must be a finite float" in capsys.readouterr().err

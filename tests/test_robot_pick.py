@@ -1,0 +1,203 @@
+"""Pick-and-place over the simulated bus: in-limit goals only, step caps, faults -> torque off + named error."""
+
+import math
+
+import numpy as np
+import pytest
+
+from clon.robot.bus import ChecksumError, FeetechBus, MotorNotRespondingError, MotorOverloadError
+from clon.robot.calibration import JointLimitError, default_calibration, write_to_bus
+from clon.robot.control_table import ARM_JOINTS, SO101_MOTORS
+from clon.robot.kinematics import UnreachableError
+from clon.robot.pick import (
+    NoDetectionError,
+    PickConfig,
+    StepCapError,
+    box_centre_pixel,
+    execute,
+    goals_for,
+    gripper_position,
+    interpolate,
+    joints_from_bus,
+    locate_target,
+    plan_pick,
+)
+from clon.robot.sim_bus import SimBus
+from clon.robot.sim_scene import SIM_BASE, ColourStandInDetector, render_scene
+from clon.robot.table import DEFAULT_LAYOUT, calibrate_table
+
+CAL = default_calibration()
+FAST = PickConfig(velocity=20000, max_step_deg=8.0, max_gripper_step=50.0, approach_height=0.03)
+
+
+@pytest.fixture(scope="module")
+def plan():
+    return plan_pick((0.22, 0.17), (0.30, 0.10), SIM_BASE, CAL, FAST)
+
+
+def _connected(sim):
+    bus = FeetechBus(sim.port, min_timeout_ms=200, retries=2)
+    bus.connect()
+    write_to_bus(CAL, bus)
+    return bus
+
+
+def test_plan_descends_straight_down_onto_the_target(plan):
+    target = SIM_BASE.table_to_base((0.22, 0.17), FAST.grasp_height)
+    close = next(w for w in plan.waypoints if w.label == "close")
+    assert np.linalg.norm(gripper_position(close.joints_deg) - target) < 1e-3
+    for w in plan.waypoints:
+        if w.label in ("descend", "above target"):
+            xy = gripper_position(w.joints_deg)[:2]
+            assert np.linalg.norm(xy - target[:2]) < 1e-3  # vertical descent, no sideways sweep
+
+
+def test_interpolation_respects_the_step_cap(plan):
+    start = np.zeros(5)
+    steps = interpolate(plan.waypoints, FAST, start, 10.0)
+    prev = start
+    for s in steps:
+        assert np.abs(s.joints_deg - prev).max() <= FAST.max_step_deg + 1e-9
+        prev = s.joints_deg
+    assert np.allclose(steps[-1].joints_deg, plan.waypoints[-1].joints_deg)
+
+
+def test_pick_sends_only_in_limit_goals_and_grasps_at_the_target(plan):
+    with SimBus(speed=20000.0) as sim:
+        bus = _connected(sim)
+        q0, g0 = joints_from_bus(bus, CAL)
+        steps = interpolate(plan.waypoints, FAST, q0, g0)
+        goals = goals_for(steps, CAL)
+        grasp = {}
+
+        def on_step(i, label):
+            if label == "close" and not grasp:
+                grasp["q"] = joints_from_bus(bus, CAL)[0]
+
+        execute(bus, CAL, goals, FAST, [s.label for s in steps], on_step)
+        bus.disconnect()
+        log = sim.goal_log
+        assert len(log) >= 6 * len(goals)
+        by_id = {m.id: CAL.motors[m.name] for m in SO101_MOTORS}
+        for mid, goal in log:
+            assert by_id[mid].range_min <= goal <= by_id[mid].range_max
+        for m in SO101_MOTORS:
+            assert sim.register(m.id, "Torque_Enable") == 0
+            assert sim.register(m.id, "Goal_Velocity") == FAST.velocity
+    target = SIM_BASE.table_to_base((0.22, 0.17), FAST.grasp_height)
+    # positions are read back within the reach tolerance (25 ticks ~ 2 deg), so allow a few mm
+    assert np.linalg.norm(gripper_position(grasp["q"]) - target) < 0.01
+
+
+@pytest.mark.parametrize(
+    "fault,motor,error",
+    [("silent", 3, MotorNotRespondingError), ("bad_checksum", 2, ChecksumError), ("overload", 6, MotorOverloadError)],
+)
+def test_fault_mid_motion_turns_torque_off_and_names_the_error(plan, fault, motor, error):
+    with SimBus(speed=20000.0) as sim:
+        bus = _connected(sim)
+        q0, g0 = joints_from_bus(bus, CAL)
+        steps = interpolate(plan.waypoints, FAST, q0, g0)
+        goals = goals_for(steps, CAL)
+        sim.inject(motor, fault, after_goal_writes=8)
+        with pytest.raises(error, match="motion stopped, torque turned off") as info:
+            execute(bus, CAL, goals, FAST)
+        assert 8 <= sim.motors[motor].goal_writes < len(goals)  # it stopped mid-motion
+        name = next(m.name for m in SO101_MOTORS if m.id == motor)
+        assert name in str(info.value)
+        for m in SO101_MOTORS:
+            if not (fault == "silent" and m.id == motor):  # a dead motor hears nothing
+                assert sim.register(m.id, "Torque_Enable") == 0, m.name
+        if fault == "silent":
+            assert "could NOT confirm" in str(info.value) and name in str(info.value)
+        bus.disconnect(disable_torque=False)
+
+
+def test_keyboard_interrupt_turns_torque_off(plan):
+    with SimBus(speed=20000.0) as sim:
+        bus = _connected(sim)
+        q0, g0 = joints_from_bus(bus, CAL)
+        goals = goals_for(interpolate(plan.waypoints, FAST, q0, g0), CAL)
+
+        def ctrl_c(i, label):
+            if i == 5:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            execute(bus, CAL, goals, FAST, on_step=ctrl_c)
+        assert all(sim.register(m.id, "Torque_Enable") == 0 for m in SO101_MOTORS)
+        bus.disconnect()
+
+
+def test_step_cap_guard_refuses_a_jump_from_the_current_pose(plan):
+    with SimBus(speed=20000.0) as sim:
+        bus = _connected(sim)
+        goals = goals_for(interpolate(plan.waypoints, FAST), CAL)  # starts at home, not where the arm is
+        with pytest.raises(StepCapError, match="cap"):
+            execute(bus, CAL, goals, FAST)
+        assert sim.motors[1].goal_writes == 1  # only the hold-in-place goal went out
+        bus.disconnect()
+
+
+def test_goal_outside_calibrated_limits_is_refused_not_clipped():
+    with pytest.raises(JointLimitError, match="elbow_flex.*outside"):
+        CAL.goal_ticks({"elbow_flex": 120.0})
+
+
+def test_unreachable_target_names_the_step():
+    with pytest.raises(UnreachableError, match="above target.*not reachable"):
+        plan_pick((0.20, 0.80), (0.30, 0.10), SIM_BASE, CAL, FAST)
+
+
+def test_detection_to_table_point_and_no_detection():
+    scene = render_scene((0.15, 0.12))
+    table = calibrate_table(scene.image_bgr, DEFAULT_LAYOUT)
+    rgb = scene.image_bgr[..., ::-1].copy()
+    xy, rec = locate_target(rgb, ColourStandInDetector("box"), "box", table)
+    assert np.linalg.norm(xy - np.array(scene.target_xy)) < 0.003
+    with pytest.raises(NoDetectionError, match="'mug'.*detected: \\['box"):
+        locate_target(rgb, ColourStandInDetector("box"), "mug", table)
+
+    def many(_):
+        return [{"category_id": 1, "name": "box", "bbox": [0, 0, 10, 10], "score": 0.3},
+                {"category_id": 1, "name": "box", "bbox": [100, 50, 20, 10], "score": 0.9}]
+
+    xy, rec = locate_target(rgb, many, "box", table)
+    assert rec["score"] == 0.9
+    assert np.allclose(xy, table.pixel_to_table([box_centre_pixel([100, 50, 20, 10])])[0])
+    assert box_centre_pixel([100, 50, 20, 10]) == (109.5, 54.5)
+
+
+def test_cli_pick_sim_end_to_end(capsys):
+    from clon.cli import main
+
+    rc = main(["robot", "pick", "--sim", "--object", "box", "--place", "0.30", "0.10", "--velocity", "20000",
+               "--max-step-deg", "8", "--approach-height", "0.03"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "STAND-IN" in out
+    mm = float(out.split("simulated grasp:")[1].split("mm from")[0].split(",")[-1])
+    assert mm < 10.0
+
+
+def test_cli_pick_dry_run_prints_trajectory_and_moves_nothing(capsys):
+    from clon.cli import main
+
+    rc = main(["robot", "pick", "--sim", "--dry-run", "--object", "box", "--place", "0.30", "0.10"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "dry run: nothing was moved" in out and "descend" in out and "goal ticks" in out
+    rows = [ln for ln in out.splitlines() if ln.strip()[:1].isdigit() and "[" in ln]
+    assert len(rows) > 20
+
+
+def test_cli_pick_without_sim_needs_files(capsys):
+    from clon.cli import main
+
+    assert main(["robot", "pick", "--object", "box", "--place", "0.3", "0.1"]) == 2
+    assert "--calibration" in capsys.readouterr().err
+
+
+def test_joint_names_line_up():
+    assert ARM_JOINTS == ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
+    assert math.isclose(CAL.to_degrees("shoulder_pan", CAL.from_degrees("shoulder_pan", 33.0)), 33.0, abs_tol=0.1)

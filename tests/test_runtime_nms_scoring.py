@@ -1,0 +1,140 @@
+"""Mask NMS (numba vs numpy reference) and each proposal-object score on hand-computed cases."""
+
+import numpy as np
+import pytest
+
+from clon.runtime import scoring
+from clon.runtime.nms import mask_iou_matrix, mask_nms, mask_nms_reference
+
+
+def _random_masks(rng, n, h, w):
+    masks = np.zeros((n, h, w), bool)
+    for i in range(n):
+        y0, x0 = rng.integers(0, h - 4), rng.integers(0, w - 4)
+        y1, x1 = rng.integers(y0 + 1, h + 1), rng.integers(x0 + 1, w + 1)
+        masks[i, y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < rng.uniform(0.5, 1.0)
+    return masks
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("tau", [0.0, 0.3, 0.5, 0.8])
+def test_mask_nms_matches_numpy_reference(seed, tau):
+    rng = np.random.default_rng(seed)
+    masks = _random_masks(rng, 40, 48, 64)
+    masks[3] = False  # an empty mask
+    masks[7] = masks[5]  # an exact duplicate (IoU 1)
+    scores = rng.random(40).round(1)  # many ties -> exercises the tie order
+    keep = mask_nms(masks, scores, tau)
+    ref = mask_nms_reference(masks, scores, tau)
+    assert keep.tolist() == ref.tolist()
+    # kept masks never overlap above tau
+    iou = mask_iou_matrix(masks[keep])
+    np.fill_diagonal(iou, 0)
+    assert iou.max(initial=0) <= tau
+
+
+def test_mask_nms_hand_case():
+    m = np.zeros((3, 10, 10), bool)
+    m[0, 0:5, 0:5] = True  # 25 px
+    m[1, 0:5, 1:5] = True  # 20 px inside 0: IoU 0.8
+    m[2, 5:10, 5:10] = True  # disjoint
+    assert mask_nms(m, np.array([0.9, 0.95, 0.1]), 0.5).tolist() == [1, 2]
+    assert mask_nms(m, np.array([0.9, 0.95, 0.1]), 0.85).tolist() == [1, 0, 2]
+    assert mask_nms(np.zeros((0, 4, 4), bool), np.zeros(0)).tolist() == []
+
+
+def test_semantic_score_top5_clamped():
+    # one proposal, one object with 6 templates at known angles to the query
+    q = np.array([[1.0, 0.0]])
+    cos = np.array([1.0, 0.8, 0.6, 0.4, 0.2, -0.5])
+    t = np.stack([cos, np.sqrt(1 - cos**2)], axis=1)[None]  # [1,6,2]
+    s, best = scoring.semantic_scores(q, t)
+    assert s[0, 0] == pytest.approx((1.0 + 0.8 + 0.6 + 0.4 + 0.2) / 5, abs=1e-6)
+    assert best[0, 0] == 0
+    # negative cosines clamp to 0: with only 2 templates (-0.5, 0.6) top-5 = mean over both
+    s2, best2 = scoring.semantic_scores(q, t[:, [5, 2]])
+    assert s2[0, 0] == pytest.approx(0.3, abs=1e-6)
+    assert best2[0, 0] == 1
+
+
+def test_appearance_score_hand_case():
+    e = np.eye(3, dtype=np.float32)
+    q = np.stack([e[0], e[1], e[2]])  # query patches x, y, z
+    q_valid = np.array([True, True, False])
+    t = np.stack([e[0], (e[1] + e[2]) / np.sqrt(2), e[2]])
+    t_valid = np.array([True, True, False])
+    # patch x matches t0 exactly (1), patch y best matches t1 with 1/sqrt2; z is invalid
+    expected = (1 + 1 / np.sqrt(2)) / 2
+    assert scoring.patch_match_score(q, q_valid, t, t_valid) == pytest.approx(expected, abs=1e-6)
+    s = scoring.appearance_scores(q[None], q_valid[None], t[None, None], t_valid[None, None], np.zeros((1, 1), int))
+    assert s[0, 0] == pytest.approx(expected, abs=1e-6)
+    # no valid query patch -> 0; anti-aligned patches clamp to 0
+    assert scoring.patch_match_score(q, np.zeros(3, bool), t, t_valid) == 0.0
+    assert scoring.patch_match_score(-t, t_valid, t, t_valid) == 0.0
+
+
+def test_appearance_uses_best_template_only():
+    e = np.eye(2, dtype=np.float32)
+    q = e[:1][None]  # [1,1,2] one patch along x
+    t = np.stack([np.stack([e[1][None], e[0][None]])])  # [C=1,V=2,Np=1,2]: view0 = y, view1 = x
+    valid = np.ones((1, 2, 1), bool)
+    assert scoring.appearance_scores(q, np.ones((1, 1), bool), t, valid, np.array([[0]]))[0, 0] == pytest.approx(0.0)
+    assert scoring.appearance_scores(q, np.ones((1, 1), bool), t, valid, np.array([[1]]))[0, 0] == pytest.approx(1.0)
+
+
+def test_visible_ratio():
+    e = np.eye(3, dtype=np.float32)
+    # template patches x, y, z; query only sees x -> 1 of 3 template patches matched
+    assert scoring.visible_ratio(e[:1], np.ones(1, bool), e, np.ones(3, bool)) == pytest.approx(1 / 3)
+
+
+def test_depth_centroid_back_projection():
+    K = np.array([[100.0, 0, 5], [0, 100.0, 5], [0, 0, 1]])
+    depth = np.zeros((10, 10), np.float32)
+    depth[5, 5] = 500  # on the principal point
+    depth[5, 7] = 1000  # x = (7-5)*1000/100 = 20
+    depth[2, 2] = np.nan
+    m = np.zeros((2, 10, 10), bool)
+    m[0, 5, 5] = m[0, 5, 7] = m[0, 2, 2] = True
+    m[1, 0, 0] = True  # no valid depth
+    t, ok = scoring.depth_centroids(m, depth, K)
+    assert ok.tolist() == [True, False]
+    np.testing.assert_allclose(t[0], [10.0, 0.0, 750.0])
+
+
+def test_geometric_score_hand_case_and_per_pair_zero():
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    # a flat 20x20 mm square at z=0 in the model frame, identity rotation, 500 mm away
+    pts = np.array([[x, y, 0] for x in (-10, 10) for y in (-10, 10)], np.float32)
+    R = np.eye(3)[None, None]  # [C=1,V=1]
+    # projected box: 50 +- 100*10/500 = [48, 52]
+    t = np.array([[0, 0, 500.0], [0, 0, 500.0]])
+    boxes = np.array([[48, 48, 52, 52], [49, 48, 53, 52]], np.float32)
+    s = scoring.geometric_scores(boxes, t, np.array([True, True]), np.zeros((2, 1), int), R, pts[None], K, (100, 100))
+    assert s[0, 0] == pytest.approx(1.0, abs=1e-6)
+    assert s[1, 0] == pytest.approx(12 / 20, abs=1e-6)  # overlap 3x4=12, union 16+16-12=20
+    # a proposal far away scores 0 for itself only (no image-wide zeroing)
+    boxes2 = np.array([[48, 48, 52, 52], [90, 90, 99, 99]], np.float32)
+    s2 = scoring.geometric_scores(boxes2, t, np.array([True, True]), np.zeros((2, 1), int), R, pts[None], K, (100, 100))
+    assert s2[0, 0] == pytest.approx(1.0, abs=1e-6) and s2[1, 0] == 0.0
+
+
+def test_renormalised_weights_and_fusion():
+    w = (0.6, 0.2, 0.2)
+    avail = np.array([[True, True, True], [True, True, False], [False, False, True], [False, True, False]])
+    wb = scoring.renormalised_weights(w, avail)
+    np.testing.assert_allclose(wb[0], [0.6, 0.2, 0.2])
+    np.testing.assert_allclose(wb[1], [0.75, 0.25, 0.0])
+    np.testing.assert_allclose(wb[2], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(wb[3], [0.0, 1.0, 0.0])
+    assert scoring.renormalised_weights((1, 0, 0), np.array([[False, True, True]])).sum() == 0
+    s_sem = np.array([[0.5, 0.9]] * 4)
+    s_app = np.array([[1.0, 0.0]] * 4)
+    s_geo = np.array([[0.0, 0.1]] * 4)
+    f = scoring.fuse(s_sem, s_app, s_geo, wb)
+    np.testing.assert_allclose(f[1], [0.75 * 0.5 + 0.25, 0.75 * 0.9], rtol=1e-6)
+    idx, score, keep = scoring.assign(f, tau_match=0.5)
+    # row 0: 0.5 vs 0.56; row 1: 0.625 vs 0.675; row 2 (geometry only): 0 vs 0.1; row 3 (appearance only): 1 vs 0
+    assert idx.tolist() == [1, 1, 1, 0]
+    np.testing.assert_allclose(score, f.max(axis=1))
+    assert keep.tolist() == (f.max(axis=1) > 0.5).tolist()
