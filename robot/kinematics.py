@@ -121,7 +121,7 @@ def solve_ik(
     position_tol: float = 2e-4,
     approach_tol: float = math.radians(3.0),
     seeds: np.ndarray | None = None,
-    max_iter: int = 200,
+    max_iter: int = 100,
     approach_weight: float = 0.05,
 ) -> IKResult:
     """Joint angles that put the gripper frame at ``target`` (m, base frame) approaching along ``approach``.
@@ -166,9 +166,10 @@ def solve_ik(
                 r2, jac2 = _residual_and_jacobian(cand, target, approach, w_dir, roll, w_roll)
                 cost2 = float(r2 @ r2)
                 if cost2 < cost:
+                    stalled = cost - cost2 < 1e-10 * cost or cost2 < 1e-24
                     qi, r, jac, cost = cand, r2, jac2, cost2
                     lam = max(lam / 3.0, 1e-9)
-                    if np.linalg.norm(step) < 1e-10:
+                    if stalled or np.linalg.norm(step) < 1e-10:
                         break
                 else:
                     lam *= 4.0

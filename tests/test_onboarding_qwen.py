@@ -82,5 +82,39 @@ def test_qwen_inputs_have_one_image_block_per_view(tiny_qwen_dir):
 
 
 def test_qwen_greedy_is_deterministic_and_recorded(tiny_qwen_dir):
-    from clon.artifacts.object_set import ObjectInfo
-    from tests_helpers_templates import templates_for_memory  # noqa: F401  (see conftest-free helper below)
+    from clon.artifacts.object_set import ObjectInfo, Templates
+    from clon.onboarding.render import template_poses
+
+    backend = lm.QwenBackend(str(tiny_qwen_dir), max_new_tokens=12, image_side=56)
+    backend.check()
+    a = backend.ask(_views(), lm.build_prompt())
+    b = backend.ask(_views(), lm.build_prompt())
+    assert a == b and isinstance(a, str)
+
+    poses = template_poses(100.0)
+    rgb = np.zeros((42, 40, 40, 3), np.uint8)
+    mask = np.zeros((42, 40, 40), bool)
+    mask[:, 10:30, 10:30] = True
+    rgb[mask] = (250, 220, 10)
+    t = Templates(rgb=rgb, depth_mm=mask * np.float32(1), mask=mask, R=poses[:, :3, :3], t_mm=poses[:, :3, 3], K=np.eye(3))
+    info = ObjectInfo(1, "duck", 100.0, np.zeros(3), np.ones(3))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a random model usually answers garbage -> fallback warning
+        mem = lm.build_memory(t, info, 0, backend)
+    assert mem.prompt == lm.build_prompt() and len(mem.view_ids) == 10
+    assert mem.raw_answer == backend.ask([lm.crop_view(rgb[v], mask[v], 56) for v in mem.view_ids], mem.prompt)
+    parsed = lm.parse_phrases(mem.raw_answer)
+    if parsed:
+        assert mem.phrases == parsed and mem.source == f"qwen2.5-vl:{tiny_qwen_dir}"
+    else:
+        assert mem.phrases == ["Yellow object"] and "no parseable" in mem.warning
+        assert mem.source == f"colour-fallback (after qwen2.5-vl:{tiny_qwen_dir})"
+
+
+def test_qwen_missing_model_is_a_clear_error(tmp_path):
+    backend = lm.QwenBackend(str(tmp_path / "no-such-model-dir"))
+    (tmp_path / "no-such-model-dir").mkdir()
+    with pytest.raises(lm.LinguisticMemoryError, match="could not load Qwen2.5-VL"):
+        backend.check()

@@ -105,3 +105,15 @@ def test_render_templates_small_and_off_centre_model(renderer):
         assert c[:2] == pytest.approx([0, 0], abs=1e-9)
         ys, xs = np.nonzero(t.mask[v])  # in view, around the principal point, not touching the border
         assert 0 < xs.min() < 79.5 < xs.max() < 159 and 0 < ys.min() < 59.5 < ys.max() < 119
+
+
+def test_no_headless_gl_is_a_clear_error(monkeypatch):
+    import ctypes.util
+
+    monkeypatch.setattr(R, "_PLATFORM", None)
+    monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
+    with pytest.raises(R.RenderBackendError, match="libEGL.*libOSMesa"):
+        R._select_platform()
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: "libOSMesa.so" if name == "OSMesa" else None)
+    assert R._select_platform() == "osmesa"
