@@ -61,6 +61,7 @@ def register(sub) -> None:
     _common_run_args(p)
     p.add_argument("--study", choices=("prompts", "weights", "grid"), required=True)
     p.set_defaults(func=cmd_ablate)
+    from clon.benchmarks import latency; latency.register(sub)  # noqa: E702  ``clon bench`` (latency/memory)
 
 
 def _common_run_args(p: argparse.ArgumentParser) -> None:

@@ -547,7 +547,7 @@ def run_worker(spec: dict) -> dict:
     if spec["path"] == "floor":
         rows = run_floor(spec, bundle, rgb, reset_ok)
         return {"spec": spec, "rows": rows, "load_s": time.perf_counter() - t_load, "rss_start_gb": rss_start,
-                "peak_method": "VmHWM reset per image" if reset_ok else "ru_maxrss (process peak)"}
+                "decoder_memory": decoder_memory_probe(bundle, rgb, spec) if reset_ok else None, "peak_method": "VmHWM reset per image" if reset_ok else "ru_maxrss (process peak)"}
     from clon.runtime.detector import Detector, DetectorConfig
 
     proposer, descriptor, keep_alive = build_path(spec, bundle)
@@ -645,6 +645,42 @@ def floor_pass(proposer, descriptor, rgb, n_prompts: int, score_threshold: float
         stages["descriptor"] = time.perf_counter() - t0
     stages["total"] = network_seconds(stages)
     return stages
+
+
+def decoder_memory_probe(bundle, rgb: np.ndarray, spec: dict) -> dict:
+    """Peak memory of one decoder call with 1 and with 2 prompts, on a session without the CPU memory
+    arena (so each call's activations are returned and measured on their own); per prompt = the difference."""
+    import onnxruntime as ort
+
+    from clon.runtime.proposals import Sam3Proposer
+    from clon.runtime.sam3_preprocess import preprocess
+    from clon.runtime.sessions import resolve_providers
+
+    options = _session_options(spec)
+    if options.providers and options.providers[0] != "cpu":
+        return {"skipped": "CPU-only probe"}
+    so = ort.SessionOptions()
+    so.enable_cpu_mem_arena = False
+    if options.threads:
+        so.intra_op_num_threads = options.threads
+    so.log_severity_level = 3
+    providers = resolve_providers(options.providers)
+    sess = {g: ort.InferenceSession(str(bundle.graph_path(g)), sess_options=so, providers=providers)
+            for g in ("sam3_vision", "sam3_decoder", "sam3_mask")}
+    proposer = Sam3Proposer(sess["sam3_vision"], sess["sam3_decoder"], sess["sam3_mask"], bundle.arrays["prompt_features"],
+                            bundle.arrays["prompt_mask"])
+    from clon.runtime.sam3_preprocess import Sam3Prep
+
+    feats = proposer.encode_image(preprocess(rgb, Sam3Prep.from_manifest(bundle.manifest)))
+    del sess["sam3_vision"]
+    out = {}
+    for p in (1, 2, 1, 2):  # twice each: the first calls also pay one-time allocations
+        reset_peak_rss()
+        before = rss_gb()
+        proposer.decode(feats, np.arange(p, dtype=np.int64) % proposer.num_prompts)
+        out[p] = peak_rss_gb() - before
+    return {"delta_gb_1_prompt": out[1], "delta_gb_2_prompts": out[2], "gb_per_prompt": max(0.0, out[2] - out[1]),
+            "method": "VmHWM - VmRSS around one decoder call, CPU arena off"}
 
 
 def calibrate(proposer, rgb: np.ndarray, n_prompts: int, kept_per_prompt: float, chunk_size: int) -> dict:
@@ -969,9 +1005,14 @@ def targets(results: list[dict], primary: str, sizes, micro: dict | None, full_s
     out.append({"name": "non-network share of clon total", "target": f"<= {100 * TARGET_NON_NETWORK:.0f} % (full size)",
                 "value": max(nn) if nn else None, "how": "worst size, measured" + ("" if full_size else " (tiny models: not the target's regime)"),
                 "met": None if not nn or not full_size else max(nn) <= TARGET_NON_NETWORK})
+    probe = next((r.get("decoder_memory") for r in results if (r.get("decoder_memory") or {}).get("gb_per_prompt") is not None), None)
+    if probe:
+        out.append({"name": "decoder memory per prompt (GB)", "target": f"<= {TARGET_DECODER_GB_PER_PROMPT}", "value": probe["gb_per_prompt"],
+                     "how": "peak of a 2-prompt minus a 1-prompt decoder call (arena off)",
+                     "met": probe["gb_per_prompt"] <= TARGET_DECODER_GB_PER_PROMPT})
     dg = _decoder_gb_per_prompt(idx, primary, sizes)
-    out.append({"name": "decoder memory per prompt (GB)", "target": f"<= {TARGET_DECODER_GB_PER_PROMPT}", "value": dg,
-                "how": "slope of per-image peak RSS over prompts", "met": None if dg is None else dg <= TARGET_DECODER_GB_PER_PROMPT})
+    out.append({"name": "per-image memory growth per prompt (GB)", "target": "~0 (prompts are decoded in chunks)", "value": dg,
+                "how": "slope of per-image peak RSS over prompts", "met": None})
     peaks = [idx[(primary, n)]["peak_rss_gb"] for n in sizes if (primary, n) in idx]
     out.append({"name": f"peak RSS {primary} (GB)", "target": f"<= {TARGET_PEAK_RSS_GB} (full size fp32)", "value": max(peaks) if peaks else None,
                 "how": "max over sizes" + ("" if full_size else " (tiny models)"),
@@ -1004,6 +1045,7 @@ def build_report(opts: BenchOptions, prepared: dict, results: list[dict], errors
         "primary": primary,
         "paths": [{"name": r["spec"]["name"], "kind": r["spec"]["path"], "load_s": r.get("load_s"), "wall_s": r.get("wall_s"),
                    "rss_models_gb": r.get("rss_models_gb"), "peak_method": r.get("peak_method")} for r in results],
+        "decoder_memory": next((r.get("decoder_memory") for r in results if r.get("decoder_memory")), None),
         "rows": rows,
         "ratios": ratios(results, primary, opts.sizes),
         "targets": targets(results, primary, opts.sizes, micro, full_size),
@@ -1167,9 +1209,11 @@ def register(sub) -> None:
                "--workdir /tmp/clon-bench-full --out benchmarks/results/cpu_full",
     )
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--random-tiny", action="store_true", help="tiny random-weight models (CI smoke test, seconds)")
+    src.add_argument("--random-tiny", action="store_true", help="tiny random-weight models (CI smoke test, about a minute)")
     src.add_argument("--random-full", action="store_true", help="full-size random-weight models: real FLOPs, hours on a 2-core CPU")
-    src.add_argument("--bundle", metavar="FILE", help="an exported bundle (its first N objects are used for each size)")
+    p.add_argument("--bundle", metavar="FILE",
+                   help="use this bundle instead of exporting one (its first N objects for each size; prompts ordered generic "
+                        "first, then object by object). With --random-*: a bundle of those random models (same --seed)")
     p.add_argument("--sam3", metavar="ID|DIR", help="with --bundle: the SAM 3 checkpoint it was exported from (torch paths)")
     p.add_argument("--dinov3", metavar="ID|DIR", help="with --bundle: the DINOv3 checkpoint it was exported from (torch paths)")
     p.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)), help="object-set sizes (default: the paper's 2,3,8,21,28,30,33)")
@@ -1216,7 +1260,7 @@ def options_from_args(args) -> BenchOptions:
     return BenchOptions(
         random=random, bundle=args.bundle, sam3=args.sam3, dinov3=args.dinov3, sizes=tuple(parse_sizes(args.sizes)),
         repeats=args.repeats, warmup=args.warmup, paths=tuple(parse_list(args.paths, PATH_KINDS, "--paths")),
-        precisions=tuple(parse_list(args.precisions, PRECISIONS, "--precisions")) if random else ("fp32",),
+        precisions=tuple(parse_list(args.precisions, PRECISIONS, "--precisions")) if random and not args.bundle else ("fp32",),
         threads=args.threads, providers=tuple(s.strip() for s in args.provider.split(",") if s.strip()),
         chunk_size=args.chunk_size, kept_per_prompt=args.kept_per_prompt, score_threshold=args.score_threshold,
         reference_prompts=args.reference_prompts, image_hw=_parse_hw(args.image_size), out=args.out,

@@ -20,6 +20,7 @@ STAGE_CLIS = (
     "clon.runtime.cli",  # detect, serve
     "clon.benchmarks.cli",  # synth, eval, ablate, bench
     "clon.robot.cli",  # robot ...
+    "clon.demo",  # demo: the whole pipeline on the embedded sample set
 )
 
 

@@ -52,6 +52,7 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
             parity = run_parity(sam3, dinov3, exported, tolerance=opts.parity_tolerance, precision=opts.precision)
             worst = max((e for g in parity.values() for e in g.values()), default=0.0)
             _step(f"parity ok (max abs err {worst:.2e}) in {time.perf_counter() - t:.1f} s")
+        preprocessing = preprocessing_metadata(sam3, dinov3)
         del sam3.model, dinov3.model  # free torch memory before precomputation
         t = _step("precomputing prompt embeddings, template descriptors, cue weights; writing bundle")
         path = pack_bundle(
@@ -60,7 +61,7 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
             out_path,
             model_info={"sam3": sam3.info, "dinov3": dinov3.info},
             tokenizer=exported.tokenizer,
-            preprocessing=preprocessing_metadata(sam3, dinov3),
+            preprocessing=preprocessing,
             precision=opts.precision,
             parity=parity,
         )

@@ -45,11 +45,21 @@ class LoadedDinov3:
 
 # ----------------------------------------------------------------------------------------- configs
 def sam3_config(kind: str):
-    """Sam3Config for ``kind`` in ("tiny", "full"): same architecture, tiny or real sizes."""
+    """Sam3Config for ``kind`` in ("tiny", "full", "mid"): same architecture; "mid" is for memory benchmarks."""
     from transformers import Sam3Config
 
     if kind == "full":
         return Sam3Config()  # defaults are the released SAM 3 sizes (1008 px, ViT 1024x32, CLIP 1024x24)
+    if kind == "mid":  # benchmarks only: full-size DETR/mask head/text, small ViT at 504 px (g = 36)
+        return Sam3Config(vision_config=dict(
+            backbone_config=dict(model_type="sam3_vit_model", hidden_size=256, intermediate_size=1024,
+                                 num_hidden_layers=4, num_attention_heads=4, image_size=504, window_size=12,
+                                 global_attn_indexes=[3]),
+            backbone_feature_sizes=[[144, 144], [72, 72], [36, 36]]),
+            text_config=dict(model_type="clip_text_model", vocab_size=len(_random_vocab_words()) + 260,
+                             hidden_size=256, intermediate_size=1024, projection_dim=256, num_hidden_layers=2,
+                             num_attention_heads=4, max_position_embeddings=TEXT_LEN, bos_token_id=0,
+                             eos_token_id=1, pad_token_id=1))
     if kind != "tiny":
         raise ModelLoadError(f"random SAM 3 config: expected one of {RANDOM_CHOICES}, got {kind!r}")
     vocab = len(_random_vocab_words()) + 260  # learned merges + bytes + specials, see _random_tokenizer
@@ -78,6 +88,8 @@ def dinov3_config(kind: str):
     from transformers import DINOv3ViTConfig
 
     common = dict(patch_size=16, image_size=DINOV3_SIZE, num_register_tokens=4, key_bias=False)
+    if kind == "mid":
+        kind = "tiny"
     if kind == "full":
         return DINOv3ViTConfig(hidden_size=1024, intermediate_size=4096, num_hidden_layers=24,
                                num_attention_heads=16, layerscale_value=1e-5, **common)

@@ -149,7 +149,9 @@ def run_parity(sam3, dinov3, exported, tolerance: float = 1e-4, precision: str |
     graphs = exported.graphs if hasattr(exported, "graphs") else dict(exported)
     tokenizer = getattr(exported, "tokenizer", None)
     if tokenizer is not None and not hasattr(tokenizer, "encode_batch"):
-        tokenizer = None  # a path: the loaded tokenizer is the same object
+        from clon.runtime.text import load_tokenizer
+
+        tokenizer = load_tokenizer(tokenizer)  # the exported tokenizer.json, as the runtime will read it
     report, ranges = {}, {}
     if "sam3_vision" in graphs:
         r, g = sam3_parity(sam3, graphs, tokenizer, phrases, session_options)

@@ -121,7 +121,11 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
     if len(set(ids)) != len(ids):
         raise OnboardingError(f"duplicate object ids in the input: {ids}")
     backend = lm.parse_vlm_spec(config.vlm)
-    vlm_extra = _file_digest(backend.path) if isinstance(backend, lm.JsonMemory) else ""
+    vlm_extra = ""
+    if isinstance(backend, lm.JsonMemory):
+        vlm_extra = _file_digest(backend.path)
+        for i, m in enumerate(models):  # every object must have phrases: fail before rendering anything
+            backend.phrases_for(m.info, i)
     prints = {m.info.obj_id: object_fingerprint(m, config, i, vlm_extra) for i, m in enumerate(models)}
 
     out.mkdir(parents=True, exist_ok=True)
@@ -153,6 +157,7 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 obj, seconds = onboard_object(model, index, backend, config, renderer)
+            renderer.clear_cache()
             for w in caught:
                 report.warnings.append(str(w.message))
                 if config.progress:

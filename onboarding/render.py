@@ -162,6 +162,10 @@ class SceneRenderer:
     def __exit__(self, *exc):
         self.close()
 
+    def clear_cache(self) -> None:
+        """Forget converted meshes (call between objects in long runs to free their memory)."""
+        self._mesh_cache.clear()
+
     def _mesh(self, obj):
         key = id(obj)
         if key not in self._mesh_cache:

@@ -22,6 +22,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -61,23 +62,54 @@ def _aa_weights(in_size: int, out_size: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=256)
-def _aa_weights_f32(in_size: int, out_size: int) -> np.ndarray:
-    w = _aa_weights(in_size, out_size).astype(np.float32)
-    w.setflags(write=False)
-    return w
+def _aa_band(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The interpolation matrix as a band: first input index [out] and weights [out, k] (float32)."""
+    w = _aa_weights(in_size, out_size)
+    nz = w > 0
+    lo = np.where(nz.any(axis=1), nz.argmax(axis=1), 0).astype(np.int64)
+    k = int(max(1, (nz.sum(axis=1)).max()))
+    band = np.zeros((out_size, k), dtype=np.float32)
+    for i in range(out_size):
+        seg = w[i, lo[i] : lo[i] + k]
+        band[i, : len(seg)] = seg
+    lo.setflags(write=False)
+    band.setflags(write=False)
+    return lo, band
+
+
+@numba.njit(cache=True, nogil=True)
+def _resample_axis0(img, lo, band):
+    """out[i] = sum_k band[i, k] * img[lo[i] + k] for a 2-D float32 array (rows resampled)."""
+    out_n, k = band.shape
+    n_in, m = img.shape
+    out = np.zeros((out_n, m), dtype=np.float32)
+    for i in range(out_n):
+        for j in range(k):
+            wgt = band[i, j]
+            src = lo[i] + j
+            if wgt == 0.0 or src >= n_in:
+                continue
+            for c in range(m):
+                out[i, c] += wgt * img[src, c]
+    return out
 
 
 def resize_aa(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
-    """Antialiased bilinear resize of a float image [H,W] or [H,W,C] to ``out_hw`` (float32)."""
+    """Antialiased bilinear resize of a float image [H,W] or [H,W,C] to ``out_hw`` (float32).
+
+    Separable and banded (each output pixel reads only the inputs under its filter), numba-compiled.
+    """
     img = np.asarray(img, dtype=np.float32)
     h, w = img.shape[:2]
     oh, ow = int(out_hw[0]), int(out_hw[1])
-    wy = _aa_weights_f32(h, oh)
-    wx = _aa_weights_f32(w, ow)
-    if img.ndim == 2:
-        return wy @ img @ wx.T
-    tmp = np.tensordot(wy, img, axes=(1, 0))  # [oh,W,C]
-    return np.ascontiguousarray(np.tensordot(tmp, wx, axes=(1, 1)).transpose(0, 2, 1))
+    c = img.shape[2] if img.ndim == 3 else 1
+    lo_y, band_y = _aa_band(h, oh)
+    lo_x, band_x = _aa_band(w, ow)
+    rows = _resample_axis0(np.ascontiguousarray(img.reshape(h, w * c)), lo_y, band_y)  # [oh, W*C]
+    cols = np.ascontiguousarray(rows.reshape(oh, w, c).transpose(1, 0, 2).reshape(w, oh * c))
+    out = _resample_axis0(cols, lo_x, band_x).reshape(ow, oh, c).transpose(1, 0, 2)  # [oh, ow, C]
+    out = np.ascontiguousarray(out)
+    return out[..., 0] if img.ndim == 2 else out
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -79,8 +79,15 @@ def test_changed_input_is_redone(tmp_path, meshes):
     report = ob.onboard(meshes, _config(out))
     assert report.reused == [1] and report.rendered == [2]
     assert osf.load_object_set(out).objects[1].memory.phrases == ["Green object"]
-    report = ob.onboard(meshes, _config(out, metadata="household object"))  # settings change -> all redone
-    assert report.rendered == [1, 2]
+    # any setting that changes the result changes the fingerprint, so those objects are redone too
+    from clon.onboarding.objects import load_mesh_files
+
+    (model,) = load_mesh_files(meshes[:1])
+    base = ob.object_fingerprint(model, _config(out), 0)
+    assert base == ob.object_fingerprint(model, _config(out), 0)
+    for changed in (_config(out, metadata="household object"), _config(out, vlm="openai:http://h/v1#m"),
+                    _config(out, distance_mm=400.0)):
+        assert ob.object_fingerprint(model, changed, 0) != base
 
 
 def test_named_errors_for_broken_sets(tmp_path, meshes):

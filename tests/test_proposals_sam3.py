@@ -28,10 +28,9 @@ def proposer(tiny_sessions, tiny_export):
                         feats, mask, Sam3Prep(size=112))
 
 
-def _reference(tiny_models, rgb, threshold):
-    """Sam3Model.forward per prompt on the same pixels, then the reference post-processing in torch."""
+def _reference_forward(tiny_models, rgb):
+    """Sam3Model.forward for every prompt on the same pixels (stock model, eager attention)."""
     import torch
-    import torch.nn.functional as F
 
     sam3 = tiny_models[0]
     enc = sam3.tokenizer.encode_batch(PHRASES)
@@ -39,11 +38,18 @@ def _reference(tiny_models, rgb, threshold):
     am = torch.tensor([e.attention_mask for e in enc])
     px = torch.from_numpy(preprocess(rgb, Sam3Prep(size=112)))
     with torch.no_grad():
-        out = sam3.model(pixel_values=px.expand(len(PHRASES), -1, -1, -1), input_ids=ids, attention_mask=am)
+        return sam3.model(pixel_values=px.expand(len(PHRASES), -1, -1, -1), input_ids=ids, attention_mask=am)
+
+
+def _reference_postprocess(out, hw, threshold):
+    """The reference post-processing in torch: score > threshold, bilinear upsample, > 0, boxes to pixels."""
+    import torch
+    import torch.nn.functional as F
+
     scores = out.pred_logits.sigmoid() * out.presence_logits.sigmoid()
-    h, w = rgb.shape[:2]
+    h, w = hw
     res = []
-    for p in range(len(PHRASES)):
+    for p in range(scores.shape[0]):
         keep = scores[p] > threshold
         m = F.interpolate(out.pred_masks[p, keep][:, None], size=(h, w), mode="bilinear", align_corners=False)[:, 0] > 0
         b = out.pred_boxes[p, keep] * torch.tensor([w, h, w, h])
@@ -53,9 +59,10 @@ def _reference(tiny_models, rgb, threshold):
 
 def test_proposals_equal_the_reference_forward(proposer, tiny_models):
     rgb = _image()
-    _, all_scores = _reference(tiny_models, rgb, 2.0)
+    out = _reference_forward(tiny_models, rgb)
+    _, all_scores = _reference_postprocess(out, rgb.shape[:2], 2.0)
     threshold = float(np.quantile(all_scores, 0.97))  # a few kept queries per prompt, not all
-    ref, _ = _reference(tiny_models, rgb, threshold)
+    ref, _ = _reference_postprocess(out, rgb.shape[:2], threshold)
     props, timings = proposer.propose(rgb, None, chunk_size=2, score_threshold=threshold)
     assert set(timings) >= {"preprocess", "image_encoder", "prompt_decoding", "mask_decoding", "mask_upsampling"}
     n_ref = sum(len(s) for _, _, s in ref)
