@@ -13,14 +13,16 @@ import pytest
 from clon.benchmarks import latency
 
 
+pytestmark = pytest.mark.slow  # ~35 s of its own on 2 idle cores (5 worker processes), plus the shared tiny export
+
+
 @pytest.fixture(scope="module")
-def bench_report(tiny_export, tmp_path_factory):
+def bench_report(tiny_models, tiny_export, tmp_path_factory):
     from clon.cli import main
-    from clon.export.models import build_random_dinov3, build_random_sam3
     from clon.export.onnx_export import preprocessing_metadata
 
     work = tmp_path_factory.mktemp("bench")
-    sam3, dino = build_random_sam3("tiny"), build_random_dinov3("tiny")
+    sam3, dino = tiny_models  # seed 0: the weights the benchmark's torch workers rebuild
     bundle = latency.write_bench_bundle(work / "bench.clon", tiny_export.graphs, tiny_export.tokenizer, 2,
                                         {"sam3": sam3.info, "dinov3": dino.info}, preprocessing_metadata(sam3, dino), "fp32")
     out = work / "out"
@@ -84,7 +86,7 @@ def test_ratios_targets_and_outputs(bench_report):
     assert t122["how"].startswith("projected") and t122["value"] > 0
     assert rep["decoder_memory"]["delta_gb_1_prompt"] >= 0
     md = (out / "bench.md").read_text()
-    assert latency.RANDOM_NOTE in md and "IC-BIN" not in md.split("## Where")[0] or True
+    assert latency.RANDOM_NOTE in md
     assert "| Dataset (# targets) |" in md and "## Targets" in md and "## Micro-benchmarks" in md
     assert (out / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [m["masks"] for m in rep["micro"]["nms"]] == [20, 40] and all(m["agree"] for m in rep["micro"]["nms"])

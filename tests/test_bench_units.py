@@ -1,0 +1,176 @@
+"""Benchmark harness pieces that need no worker processes: threshold calibration, object-set subsets,
+the torch-session adapter, the reference post-processing, projections/targets, micro-benchmark inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from clon.benchmarks import latency, micro
+from clon.errors import ClonError
+
+
+def test_prompt_counts_follow_the_paper_sizes():
+    assert [latency.prompts_for(n) for n in latency.DEFAULT_SIZES] == [10, 14, 34, 86, 114, 122, 134]
+    assert set(latency.PAPER_ROWS) == set(latency.DEFAULT_SIZES)
+    assert latency.PAPER_ROWS[30]["dataset"] == "T-LESS" and latency.PAPER_ROWS[30]["det_time_s"] == 12.67
+
+
+def test_calibrated_threshold_keeps_k_queries_per_prompt():
+    scores = np.random.default_rng(0).uniform(0.2, 0.4, (6, 200))
+    for k in (1, 2, 5):
+        thr = latency.calibrated_threshold(scores, k)
+        assert int((scores > thr).sum()) == 6 * k
+    assert (scores > latency.calibrated_threshold(scores, 0)).sum() == 0
+    with pytest.raises(latency.BenchError):
+        latency.calibrated_threshold(np.zeros(5), 2)
+
+
+def test_cli_parsing_errors_name_the_flag():
+    assert latency.parse_sizes("8,2,2,3") == [2, 3, 8]
+    for bad in ("", "a,b", "0,2"):
+        with pytest.raises(latency.BenchError, match="--sizes"):
+            latency.parse_sizes(bad)
+    with pytest.raises(latency.BenchError, match="--paths"):
+        latency.parse_list("clon,gpu", latency.PATH_KINDS, "--paths")
+    with pytest.raises(latency.BenchError, match="--image-size"):
+        latency._parse_hw("640")
+
+
+def _bundle(tmp_path, n_objects=3, order=None):
+    from clon.artifacts.bundle import read_bundle, write_bundle
+
+    memory = latency.synthetic_memory(n_objects)
+    prompts = latency.prompt_table(memory)
+    if order is not None:
+        prompts = [prompts[i] for i in order]
+    arrays = latency.synthetic_object_arrays(n_objects, dim=8, n_patches=4, n_views=3, n_points=5)
+    arrays["prompt_features"] = np.arange(len(prompts), dtype=np.float32)[:, None, None] * np.ones((1, 32, 4), np.float32)
+    arrays["prompt_mask"] = np.ones((len(prompts), 32), np.int64)
+    manifest = {"objects": [{"obj_id": i + 1, "name": n, "index": i} for i, (n, _) in enumerate(memory)], "prompts": prompts}
+    return read_bundle(write_bundle(tmp_path / "b.clon", manifest, {}, arrays), cache_dir=tmp_path / "cache")
+
+
+def test_subset_bundle_keeps_the_first_objects_and_their_prompt_prefix(tmp_path):
+    b = _bundle(tmp_path)
+    assert len(b.manifest["prompts"]) == latency.prompts_for(3)
+    sub = latency.subset_bundle(b, 2)
+    assert [o["obj_id"] for o in sub.manifest["objects"]] == [1, 2]
+    assert len(sub.manifest["prompts"]) == latency.prompts_for(2)
+    assert {p["obj_id"] for p in sub.manifest["prompts"]} == {-1, 1, 2}
+    assert sub.arrays["template_cls"].shape[0] == 2 and sub.arrays["model_points_mm"].shape[0] == 2
+    assert sub.arrays["prompt_features"][:, 0, 0].tolist() == list(range(10))  # prompt ids index the full table
+    assert sum(p["is_colour"] for p in sub.manifest["prompts"]) == 2
+    assert b.manifest["objects"] and len(b.arrays["template_cls"]) == 3  # the original is untouched
+    with pytest.raises(latency.BenchError, match="4 objects"):
+        latency.subset_bundle(b, 4)
+
+
+def test_subset_bundle_refuses_prompts_that_are_not_a_prefix(tmp_path):
+    n = latency.prompts_for(3)
+    order = list(range(2, n)) + [0, 1]  # generic prompts last
+    with pytest.raises(latency.BenchError, match="prefix"):
+        latency.subset_bundle(_bundle(tmp_path, order=order), 1)
+
+
+def test_torch_session_behaves_like_an_ort_session():
+    import torch
+
+    from clon.benchmarks.reference_torch import NodeArg, TorchSession
+
+    class Two(torch.nn.Module):
+        def forward(self, a, b):
+            return a + b, a * b
+
+    s = TorchSession(Two(), [NodeArg("a", [2], "tensor(float)"), NodeArg("b", [2], "tensor(float)")],
+                     [NodeArg("sum", [2], "tensor(float)"), NodeArg("prod", [2], "tensor(float)")], {"clon.graph": "two"})
+    a, b = np.array([1.0, 2.0], np.float32), np.array([3.0, 4.0], np.float32)
+    prod, total = s.run(["prod", "sum"], {"b": b, "a": a})
+    assert prod.tolist() == [3.0, 8.0] and total.tolist() == [4.0, 6.0]
+    assert [o.tolist() for o in s.run(None, {"a": a, "b": b})] == [[4.0, 6.0], [3.0, 8.0]]
+    assert [i.name for i in s.get_inputs()] == ["a", "b"] and s.get_modelmeta().custom_metadata_map["clon.graph"] == "two"
+    with pytest.raises(ClonError, match="missing inputs"):
+        s.run(None, {"a": a})
+    with pytest.raises(ClonError, match="no output"):
+        s.run(["nope"], {"a": a, "b": b})
+
+
+def test_torch_dinov3_session_matches_the_exported_graph(tiny_models, tiny_export, tiny_sessions):
+    from clon.benchmarks.reference_torch import torch_sessions
+
+    sessions = torch_sessions(None, tiny_models[1].model, tiny_export.graphs)
+    x = np.random.default_rng(0).normal(size=(2, 3, 224, 224)).astype(np.float32)
+    got = sessions["dinov3"].run(["cls_token", "patch_tokens"], {"pixel_values": x})
+    ref = tiny_sessions["dinov3"].run(["cls_token", "patch_tokens"], {"pixel_values": x})
+    for g, r in zip(got, ref):
+        assert g.shape == r.shape and np.max(np.abs(g - r)) < 1e-3 * max(1.0, np.abs(r).max())
+    assert [o.name for o in sessions["dinov3"].get_outputs()] == [o.name for o in tiny_sessions["dinov3"].get_outputs()]
+
+
+def test_reference_postprocess_matches_the_runtime_upsampling():
+    import torch
+
+    from clon.benchmarks.reference_torch import reference_postprocess
+    from clon.runtime.proposals import query_scores, upsample_masks
+
+    rng = np.random.default_rng(1)
+    logits = rng.normal(size=(1, 20)).astype(np.float32)
+    presence = np.array([[0.3]], np.float32)
+    masks = rng.normal(size=(1, 20, 16, 16)).astype(np.float32)
+    boxes = rng.uniform(0, 1, (1, 20, 4)).astype(np.float32)
+    thr = float(np.sort(query_scores(logits, presence)[0])[-4])  # keeps the top 3
+    m, b, s = reference_postprocess(*(torch.from_numpy(a) for a in (logits, presence, masks, boxes)), (48, 64), thr)
+    keep = np.flatnonzero(query_scores(logits, presence)[0] > thr)
+    assert len(keep) == 3 and m.shape == (3, 48, 64) and b.shape == (3, 4)
+    assert np.allclose(b, boxes[0, keep] * [64, 48, 64, 48])
+    ours = upsample_masks(masks[0, keep], (48, 64))
+    assert np.mean(m == ours) > 0.995  # same bilinear (half-pixel centres); only ties at 0 may differ
+
+
+def _rows(path, per_p):
+    """Synthetic worker rows: total = per_p(P) with all time in prompt decoding except a fixed encoder."""
+    rows = []
+    for n in (2, 3):
+        p = latency.prompts_for(n)
+        total = per_p(p)
+        stages = {k: {"median": 0.0, "iqr": 0.0, "n": 1} for k in latency.STAGES}
+        stages["total"] = {"median": total, "iqr": 0.0, "n": 1}
+        stages["image_encoder"]["median"] = 0.5 * total
+        stages["prompt_decoding"]["median"] = 0.45 * total
+        rows.append({"objects": n, "prompts": p, "path": path, "stages": stages, "counts": {}, "extra": {},
+                     "peak_rss_gb": 1.0 + 0.01 * p, "rss_before_gb": 0.5, "non_network_share": 0.05})
+    return {"spec": {"name": path, "path": path.split("-")[0]}, "rows": rows}
+
+
+def test_projection_ratios_and_targets():
+    results = [_rows("clon-fp32", lambda p: 10 + 1.0 * p), _rows("reference", lambda p: 20.0 * p), _rows("floor", lambda p: 9 + 1.0 * p)]
+    r = latency.ratios(results, "clon-fp32", (2, 3))
+    assert r[0]["prompts"] == 10 and r[0]["reference_over_clon"] == pytest.approx(200 / 20)
+    assert r[1]["clon_over_floor"] == pytest.approx(24 / 23)
+    t = {x["name"]: x for x in latency.targets(results, "clon-fp32", (2, 3), None, full_size=True)}
+    t122 = t["reference / clon at 122 prompts"]
+    assert t122["how"].startswith("projected") and t122["value"] == pytest.approx(20 * 122 / 132) and t122["met"] is False
+    assert t["reference / clon at 10 prompts"]["how"] == "measured" and t["reference / clon at 10 prompts"]["met"] is True
+    assert t["clon total / floor"]["value"] == pytest.approx(20 / 19) and t["clon total / floor"]["met"] is True
+    assert t["per-image memory growth per prompt (GB)"]["value"] == pytest.approx(0.01)
+    assert t["non-network share of clon total"]["met"] is False  # 0.05 > 0.05 is false ... <= holds
+    one = latency.projection({10: results[1]["rows"][0]}, "reference")
+    assert one(20) == pytest.approx(0.05 * 200 + 0.95 * 200 * 2)  # per-prompt stages scale, the rest is fixed
+
+
+def test_non_network_share():
+    st = {k: 0.0 for k in latency.STAGES}
+    st.update(total=10.0, image_encoder=6.0, prompt_decoding=3.0, nms=0.5, crops=0.5)
+    assert latency.non_network_share(st) == pytest.approx(0.1)
+
+
+def test_micro_inputs_and_nms_agreement():
+    masks, scores = micro.synthetic_masks(24, (60, 80), seed=3)
+    assert masks.shape == (24, 60, 80) and masks.any(axis=(1, 2)).all() and scores.shape == (24,)
+    rows = micro.bench_nms((12, 24), repeats=1, image_hw=(60, 80))
+    assert [r["masks"] for r in rows] == [12, 24] and all(r["agree"] for r in rows)
+    assert all(0 < r["kept"] < r["masks"] for r in rows)  # clusters of near-duplicates are merged
+    rgb, mask = micro.synthetic_template((60, 80))
+    from clon.runtime import cues
+
+    assert micro.hs_entropy_numpy(rgb, mask) == pytest.approx(cues.hs_entropy(rgb, mask), abs=1e-12)
