@@ -87,6 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--prompts", default="1,4", help="decoder batch sizes to time, comma separated")
     ap.add_argument("--compare-attention", action="store_true",
                     help="also export the decoder with unchunked (eager) attention and compare memory per prompt")
+    ap.add_argument("--attn-chunk", type=int, default=None,
+                    help="query rows per chunk in the DETR encoder self-attention (default: the exporter's 1024)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     args = ap.parse_args(argv)
 
@@ -101,7 +103,8 @@ def main(argv=None) -> int:
     build_s = time.perf_counter() - t0
     print(f"built random {args.random} models in {build_s:.1f} s", file=sys.stderr)
     t0 = time.perf_counter()
-    ex = export_all(sam3, dinov3, out, precision=args.precision)
+    chunk = {} if args.attn_chunk is None else {"attn_chunk": args.attn_chunk}
+    ex = export_all(sam3, dinov3, out, precision=args.precision, **chunk)
     export_s = time.perf_counter() - t0
     meta = {"size": sam3.info["image_size"], "grid": sam3.info["image_size"] // sam3.info["patch_size"],
             "hidden": sam3.info["hidden_size"]}

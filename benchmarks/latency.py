@@ -25,7 +25,6 @@ reference 0.5), so the score threshold is calibrated once on the benchmark image
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import datetime as _dt
 import json
@@ -181,6 +180,20 @@ def peak_rss_gb() -> float | None:
     return kb / 1024**2
 
 
+def gpu_memory_gb() -> float | None:
+    """GPU memory held by this process (nvidia-smi; covers onnxruntime's CUDA arena and torch), else None."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-compute-apps=pid,used_memory", "--format=csv,noheader,nounits"],
+                             capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    for line in out.splitlines():
+        parts = [p.strip() for p in line.split(",")]
+        if len(parts) == 2 and parts[0] == str(os.getpid()):
+            return float(parts[1]) / 1024
+    return 0.0
+
+
 def reset_peak_rss() -> bool:
     """Reset VmHWM to the current RSS (Linux >= 4.0); False where the kernel does not allow it."""
     try:
@@ -198,7 +211,6 @@ def reset_peak_rss() -> bool:
 
 def machine_info() -> dict:
     info = {
-        "hostname_hash": hex(abs(hash(platform.node())) % (1 << 32)),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "cpu_count": os.cpu_count(),
@@ -363,6 +375,8 @@ def write_bench_bundle(out_path: Path, graphs: dict[str, Path], tokenizer_path: 
     weights = cues.cue_weights(s_dis, e_app, g_dis)
     files, graph_meta = {}, {}
     for name, path in graphs.items():
+        if name == "sam3_text":
+            continue  # prompts are precomputed above; the runtime needs the text graph only for new phrases
         path = Path(path)
         files[f"models/{path.name}"] = path
         extra = []
@@ -507,17 +521,26 @@ def _stage_dict(timings: dict) -> dict:
     return out
 
 
-def _image_measure(run, repeats: int, warmup: int, reset_ok: bool):
-    """Warm-up (untimed) then ``repeats`` timed images; per image stage timings, counts and peak RSS."""
+def _image_measure(run, repeats: int, warmup: int, reset_ok: bool, gpu: bool = False):
+    """Warm-up (untimed) then ``repeats`` timed images; per image stage timings, counts, peak RSS (and
+    GPU memory: torch's peak allocation, or what nvidia-smi shows this process holding for onnxruntime)."""
     for _ in range(max(0, warmup)):
         run()
     samples = []
     for _ in range(max(1, repeats)):
         if reset_ok:
             reset_peak_rss()
+        torch_gpu = gpu and "torch" in sys.modules and sys.modules["torch"].cuda.is_available()
+        if torch_gpu:
+            sys.modules["torch"].cuda.reset_peak_memory_stats()
         before = rss_gb()
         stages, counts, extra = run()
-        samples.append({"stages": stages, "counts": counts, "extra": extra, "rss_before_gb": before, "peak_rss_gb": peak_rss_gb()})
+        sample = {"stages": stages, "counts": counts, "extra": extra, "rss_before_gb": before, "peak_rss_gb": peak_rss_gb()}
+        if gpu:
+            smi = gpu_memory_gb()
+            tg = sys.modules["torch"].cuda.max_memory_allocated() / 1024**3 if torch_gpu else None
+            sample["gpu_memory_gb"] = max(v for v in (smi, tg, 0.0) if v is not None)
+        samples.append(sample)
     return samples
 
 
@@ -532,6 +555,7 @@ def _aggregate(samples: list[dict]) -> dict:
         "peak_rss_gb": max((s["peak_rss_gb"] or 0.0) for s in samples),
         "rss_before_gb": min((s["rss_before_gb"] or 0.0) for s in samples),
         "non_network_share": share,
+        "gpu_memory_gb": max((s.get("gpu_memory_gb") or 0.0) for s in samples) if any("gpu_memory_gb" in s for s in samples) else None,
     }
 
 
@@ -575,7 +599,8 @@ def run_worker(spec: dict) -> dict:
             extra = dict(getattr(proposer, "last_info", {}) or {})
             return _stage_dict(dets.timings), dict(dets.counts), extra
 
-        samples = _image_measure(run, int(spec["repeats"]), int(spec["warmup"]) if not rows else int(spec.get("warmup_later", spec["warmup"])), reset_ok)
+        samples = _image_measure(run, int(spec["repeats"]), int(spec["warmup"]) if not rows else int(spec.get("warmup_later", spec["warmup"])), reset_ok,
+                                 spec.get("device") == "cuda")
         row = {"objects": n_obj, "prompts": n_prompts, "path": spec["name"], **_aggregate(samples)}
         rows.append(row)
         _progress(f"{spec['name']}: {n_obj} objects / {n_prompts} prompts: {row['stages']['total']['median']:.2f} s per image, "
@@ -609,7 +634,8 @@ def run_floor(spec: dict, bundle, rgb: np.ndarray, reset_ok: bool) -> list[dict]
             stages = floor_pass(proposer, descriptor, rgb, n_prompts, float(spec["score_threshold"]), crops)
             return stages, {"prompts": n_prompts, "crops": n_crops}, {}
 
-        samples = _image_measure(run, int(spec["repeats"]), int(spec["warmup"]) if not rows else int(spec.get("warmup_later", spec["warmup"])), reset_ok)
+        samples = _image_measure(run, int(spec["repeats"]), int(spec["warmup"]) if not rows else int(spec.get("warmup_later", spec["warmup"])), reset_ok,
+                                 spec.get("device") == "cuda")
         row = {"objects": n_obj, "prompts": n_prompts, "path": "floor", **_aggregate(samples)}
         rows.append(row)
         _progress(f"floor: {n_obj} objects / {n_prompts} prompts: {row['stages']['total']['median']:.2f} s")
@@ -1103,7 +1129,8 @@ def report_markdown(rep: dict) -> str:
             note = ""
             if (r.get("extra") or {}).get("time_scale", 1.0) != 1.0:
                 note = f" (SAM 3 part ×{r['extra']['time_scale']:.1f} from {r['extra']['prompts_run']} prompts)"
-            lines.append(f"| {label} | {r['prompts']} | {name}{note} | {props} | {c.get('detections', '–')} | {_fmt(r['peak_rss_gb'])} | "
+            lines.append(f"| {label} | {r['prompts']} | {name}{note} | {props} | {c.get('detections', '–')} | {_fmt(r['peak_rss_gb'])}"
+                         f"{'' if r.get('gpu_memory_gb') is None else ' RSS, ' + _fmt(r['gpu_memory_gb']) + ' GPU'} | "
                          f"{_fmt(t)} ± {_fmt(r['stages']['total']['iqr'])} | {_fmt(t / base if base and t else None)}x |")
         if paper:
             lines.append(f"| {label} | {prompts_for(n)} | *paper: Ours (GPU, SAM 3 per prompt)* | {paper['proposals']} (after) | – | "

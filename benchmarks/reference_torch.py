@@ -110,8 +110,9 @@ class TorchSession:
         if missing:
             raise ClonError(f"torch {self.name}: missing inputs {missing} (got {sorted(feeds)})")
         t0 = time.perf_counter()
+        device = _device(self.module)
         with torch.inference_mode():
-            args = [torch.from_numpy(np.ascontiguousarray(feeds[i.name])) for i in self._inputs]
+            args = [torch.from_numpy(np.ascontiguousarray(feeds[i.name])).to(device) for i in self._inputs]
             out = self.module(*args)
         if not isinstance(out, (tuple, list)):
             out = (out,)
@@ -159,18 +160,35 @@ def torch_sessions(sam3_model, dinov3_model, graph_paths: dict[str, Path], attn_
 # ----------------------------------------------------------------------------------------------------
 
 
+def _device(module):
+    try:
+        return next(module.parameters()).device
+    except StopIteration:
+        return "cpu"
+
+
+def _sync(device) -> None:
+    if str(device).startswith("cuda"):
+        import torch
+
+        torch.cuda.synchronize()
+
+
 class _StageClock:
-    """Accumulates the wall time spent inside a submodule's forward (forward pre-hook + hook)."""
+    """Accumulates the wall time spent inside a submodule's forward (forward pre-hook + hook; CUDA synced)."""
 
     def __init__(self, module):
         self.seconds = 0.0
         self._t0 = None
+        self._device = _device(module)
         self._handles = [module.register_forward_pre_hook(self._pre), module.register_forward_hook(self._post)]
 
     def _pre(self, module, args):
+        _sync(self._device)
         self._t0 = time.perf_counter()
 
     def _post(self, module, args, output):
+        _sync(self._device)
         if self._t0 is not None:
             self.seconds += time.perf_counter() - self._t0
             self._t0 = None
@@ -199,8 +217,8 @@ def reference_postprocess(pred_logits, presence_logits, pred_masks, pred_boxes, 
         return np.zeros((0, h, w), bool), np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
     logits = pred_masks[0, keep][:, None]
     masks = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)[:, 0] > 0
-    boxes = pred_boxes[0, keep] * torch.tensor([w, h, w, h], dtype=pred_boxes.dtype)
-    return masks.numpy(), boxes.numpy().astype(np.float32), scores[keep].numpy().astype(np.float32)
+    boxes = pred_boxes[0, keep] * torch.tensor([w, h, w, h], dtype=pred_boxes.dtype, device=pred_boxes.device)
+    return masks.cpu().numpy(), boxes.cpu().numpy().astype(np.float32), scores[keep].cpu().numpy().astype(np.float32)
 
 
 class ReferenceSam3Proposer:
@@ -232,7 +250,8 @@ class ReferenceSam3Proposer:
         import torch
 
         enc = self.tokenizer.encode(text)
-        return torch.tensor([enc.ids], dtype=torch.long), torch.tensor([enc.attention_mask], dtype=torch.long)
+        dev = _device(self.model)
+        return (torch.tensor([enc.ids], dtype=torch.long, device=dev), torch.tensor([enc.attention_mask], dtype=torch.long, device=dev))
 
     def propose(self, rgb: np.ndarray, prompt_ids, chunk_size: int = 1, score_threshold: float = 0.5):
         """rgb -> (Proposals pooled over prompts, timings) — same contract as the runtime proposer."""
@@ -245,7 +264,7 @@ class ReferenceSam3Proposer:
         scale = len(prompt_ids) / max(1, len(run_ids))
         hw = rgb.shape[:2]
         t0 = time.perf_counter()
-        pixels = torch.from_numpy(np.ascontiguousarray(self.preprocess(rgb)))
+        pixels = torch.from_numpy(np.ascontiguousarray(self.preprocess(rgb))).to(_device(self.model))
         t_pre = time.perf_counter() - t0
         self.vision_clock.reset()
         self.text_clock.reset()
@@ -256,6 +275,7 @@ class ReferenceSam3Proposer:
             t1 = time.perf_counter()
             with torch.inference_mode():
                 out = self.model(pixel_values=pixels, input_ids=ids, attention_mask=am)
+            _sync(pixels.device)
             t2 = time.perf_counter()
             m, b, s = reference_postprocess(out.pred_logits, out.presence_logits, out.pred_masks, out.pred_boxes, hw, score_threshold)
             t_upsample += time.perf_counter() - t2

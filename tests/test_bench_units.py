@@ -149,11 +149,13 @@ def test_projection_ratios_and_targets():
     assert r[1]["clon_over_floor"] == pytest.approx(24 / 23)
     t = {x["name"]: x for x in latency.targets(results, "clon-fp32", (2, 3), None, full_size=True)}
     t122 = t["reference / clon at 122 prompts"]
-    assert t122["how"].startswith("projected") and t122["value"] == pytest.approx(20 * 122 / 132) and t122["met"] is False
+    assert t122["how"].startswith("projected") and t122["value"] == pytest.approx(20 * 122 / 132) and t122["met"] is True
     assert t["reference / clon at 10 prompts"]["how"] == "measured" and t["reference / clon at 10 prompts"]["met"] is True
     assert t["clon total / floor"]["value"] == pytest.approx(20 / 19) and t["clon total / floor"]["met"] is True
     assert t["per-image memory growth per prompt (GB)"]["value"] == pytest.approx(0.01)
-    assert t["non-network share of clon total"]["met"] is False  # 0.05 > 0.05 is false ... <= holds
+    assert t["non-network share of clon total"]["value"] == pytest.approx(0.05) and t["non-network share of clon total"]["met"] is True
+    tiny = {x["name"]: x for x in latency.targets(results, "clon-fp32", (2, 3), None, full_size=False)}
+    assert tiny["non-network share of clon total"]["met"] is None  # not judged on tiny models
     one = latency.projection({10: results[1]["rows"][0]}, "reference")
     assert one(20) == pytest.approx(0.05 * 200 + 0.95 * 200 * 2)  # per-prompt stages scale, the rest is fixed
 
