@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from clon.errors import ClonError
+from clon.fileio import write_text_atomic
 
 OBJECT_SET_SCHEMA = 1
 N_TEMPLATES = 42
@@ -131,12 +132,6 @@ class ObjectSetError(ClonError):
 
 def object_dir_name(obj_id: int) -> str:
     return f"obj_{int(obj_id):06d}"
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}{_TMP_TAG}{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _info_to_json(info: ObjectInfo) -> dict:
@@ -272,7 +267,7 @@ def write_manifest(set_dir: str | Path, memory: ObjectSetMemory, extra: dict | N
         **(extra or {}),
     }
     path = set_dir / MANIFEST
-    _atomic_write_text(path, json.dumps(manifest, indent=2, ensure_ascii=False))
+    write_text_atomic(path, json.dumps(manifest, indent=2, ensure_ascii=False))
     return path
 
 

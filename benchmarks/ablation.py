@@ -10,6 +10,7 @@ import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from clon.fileio import write_bytes_atomic, write_json_atomic
 from clon.artifacts import bop
 from clon.benchmarks import evaluation as ev
 from clon.benchmarks import scaleout
@@ -81,6 +82,6 @@ def table_markdown(rows: list[AblationRow], title: str) -> str:
 def write_table(rows: list[AblationRow], out_dir: str | Path, study: str, dataset: str) -> dict[str, Path]:
     out_dir = Path(out_dir)
     paths = {"json": out_dir / f"ablation_{study}_{dataset}.json", "md": out_dir / f"ablation_{study}_{dataset}.md"}
-    bop.write_json_atomic(paths["json"], {"study": study, "dataset": dataset, "rows": [r.__dict__ for r in rows]})
-    bop.write_bytes_atomic(paths["md"], table_markdown(rows, f"Ablation '{study}' on {dataset}").encode())
+    write_json_atomic(paths["json"], {"study": study, "dataset": dataset, "rows": [r.__dict__ for r in rows]})
+    write_bytes_atomic(paths["md"], table_markdown(rows, f"Ablation '{study}' on {dataset}").encode())
     return paths

@@ -26,6 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
+from clon.fileio import write_bytes_atomic, write_json_atomic
 from clon.artifacts import bop
 from clon.errors import ClonError
 
@@ -415,11 +416,11 @@ def write_report(rep: EvalReport, out_dir: str | Path, stem: str | None = None, 
     out_dir = Path(out_dir)
     stem = stem or f"scores_{rep.method}_{rep.dataset}"
     paths = {"json": out_dir / f"{stem}.json", "md": out_dir / f"{stem}.md"}
-    bop.write_json_atomic(paths["json"], rep.to_json())
-    bop.write_bytes_atomic(paths["md"], report_markdown(rep).encode())
+    write_json_atomic(paths["json"], rep.to_json())
+    write_bytes_atomic(paths["md"], report_markdown(rep).encode())
     if png:
         paths["png"] = out_dir / f"{stem}_visib.png"
-        bop.write_bytes_atomic(paths["png"], plot_visib_png(rep))
+        write_bytes_atomic(paths["png"], plot_visib_png(rep))
     return paths
 
 

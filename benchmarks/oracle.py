@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.fileio import write_bytes_atomic, write_json_atomic
 from clon.artifacts import bop
 from clon.runtime.proposals import Proposals
 
@@ -164,7 +165,7 @@ def colour_descriptor_graph(path: str | Path, size: int = 224, patch: int = 16, 
     model.ir_version = 8
     onnx.checker.check_model(model)
     path = Path(path)
-    bop.write_bytes_atomic(path, model.SerializeToString())
+    write_bytes_atomic(path, model.SerializeToString())
     return path
 
 

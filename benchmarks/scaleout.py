@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
+from clon.fileio import write_bytes_atomic, write_json_atomic
 from clon.artifacts import bop
 from clon.errors import ClonError
 
@@ -105,7 +106,7 @@ def claim_work(work: Path, spec: RunSpec) -> None:
             raise RunError(f"{work}: holds results of a different run ({old}), not of {key}; "
                            "delete the folder or choose another output folder")
     else:
-        bop.write_json_atomic(p, key)
+        write_json_atomic(p, key)
 
 
 def done_images(work: Path, images: Sequence[tuple[int, int]]) -> set[tuple[int, int]]:
@@ -118,7 +119,7 @@ def save_image_records(work: Path, scene_id: int, im_id: int, records: list) -> 
             raise RunError(f"detector returned a record for scene {r.get('scene_id')} image {r.get('image_id')} "
                            f"while running scene {scene_id} image {im_id}")
     bop.validate_results(records)
-    bop.write_bytes_atomic(image_file(work, scene_id, im_id), json.dumps(records).encode())
+    write_bytes_atomic(image_file(work, scene_id, im_id), json.dumps(records).encode())
 
 
 def gather(work: Path, images: Sequence[tuple[int, int]]) -> list[dict]:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.fileio import write_bytes_atomic, write_json_atomic
 from clon.artifacts import bop
 from clon.errors import ClonError
 
@@ -105,9 +106,9 @@ def write_models_folder(out_dir: str | Path, meshes: dict[int, object]) -> Path:
     for obj_id, mesh in sorted(meshes.items()):
         m = mesh.copy()
         m.apply_translation(-np.asarray(m.bounds).mean(axis=0))
-        bop.write_bytes_atomic(out_dir / f"obj_{obj_id:06d}.ply", m.export(file_type="ply", encoding="binary"))
+        write_bytes_atomic(out_dir / f"obj_{obj_id:06d}.ply", m.export(file_type="ply", encoding="binary"))
         infos[str(obj_id)] = models_info_entry(m)
-    bop.write_json_atomic(out_dir / "models_info.json", infos)
+    write_json_atomic(out_dir / "models_info.json", infos)
     return out_dir
 
 
@@ -368,8 +369,8 @@ def synthesize(models_dir: str | Path, out_dir: str | Path, cfg: SynthConfig, pr
     mdir.mkdir(parents=True, exist_ok=True)
     for m in models:
         shutil.copyfile(m.path, mdir / m.path.name)
-    bop.write_json_atomic(mdir / "models_info.json", {str(m.obj_id): m.info for m in models})
-    bop.write_json_atomic(out_dir / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
+    write_json_atomic(mdir / "models_info.json", {str(m.obj_id): m.info for m in models})
+    write_json_atomic(out_dir / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
                                                      "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": H, "width": W})
     targets19, targets24 = [], []
     bar = tqdm(total=cfg.scenes * cfg.images_per_scene, desc="synth", unit="img", disable=not progress)
@@ -436,21 +437,21 @@ def synthesize(models_dir: str | Path, out_dir: str | Path, cfg: SynthConfig, pr
                     dm = res.instance == len(picks) + di
                     files[f"mask_distractor/{im_id:06d}_{di:06d}.png"] = _png(dm.astype(np.uint8) * 255)
                 for rel, data in files.items():
-                    bop.write_bytes_atomic(sdir / rel, data)
+                    write_bytes_atomic(sdir / rel, data)
                 cams[im_id] = bop.CameraInfo(K=K, depth_scale=DEPTH_SCALE, R_w2c=w2c[:3, :3], t_w2c_mm=w2c[:3, 3])
                 gts[im_id] = im_gts
                 targets19 += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": scene_id} for o, c in sorted(counts.items())]
                 targets24.append({"im_id": im_id, "scene_id": scene_id})
                 bar.update(1)
             gt_json, info_json = bop.dump_scene_gt(gts)
-            bop.write_json_atomic(sdir / "scene_camera.json", bop.dump_scene_camera(cams))
-            bop.write_json_atomic(sdir / "scene_gt.json", gt_json)
-            bop.write_json_atomic(sdir / "scene_gt_info.json", info_json)
+            write_json_atomic(sdir / "scene_camera.json", bop.dump_scene_camera(cams))
+            write_json_atomic(sdir / "scene_gt.json", gt_json)
+            write_json_atomic(sdir / "scene_gt_info.json", info_json)
     finally:
         bar.close()
         _close_renderers([r for r in (ren_big, ren) if r is not None])
-    bop.write_json_atomic(out_dir / "test_targets_bop19.json", targets19)
-    bop.write_json_atomic(out_dir / "test_targets_bop24.json", targets24)
+    write_json_atomic(out_dir / "test_targets_bop19.json", targets19)
+    write_json_atomic(out_dir / "test_targets_bop24.json", targets24)
     return out_dir
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.fileio import write_bytes_atomic
 from clon.errors import ClonError
 from clon.onboarding.objects import info_from_mesh, load_mesh_mm
 
@@ -98,12 +99,6 @@ def convert_sample(obj: SampleObject, data_dir: Path):
     return mesh
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def write_pybullet_sample(out_dir: Path, names: list[str] | None = None) -> Path:
     """Write the sample set as a BOP models folder at ``out_dir``; returns it. Idempotent."""
     data_dir = pybullet_data_dir()
@@ -116,7 +111,7 @@ def write_pybullet_sample(out_dir: Path, names: list[str] | None = None) -> Path
     info = {}
     for i, obj in enumerate(chosen, start=1):
         mesh = convert_sample(obj, data_dir)
-        _atomic_write_bytes(out_dir / f"obj_{i:06d}.ply", mesh.export(file_type="ply"))
+        write_bytes_atomic(out_dir / f"obj_{i:06d}.ply", mesh.export(file_type="ply"))
         oi = info_from_mesh(i, obj.name, mesh)
         info[str(i)] = {
             "diameter": round(oi.diameter_mm, 6),
@@ -124,5 +119,5 @@ def write_pybullet_sample(out_dir: Path, names: list[str] | None = None) -> Path
             "size_x": float(oi.bbox_size_mm[0]), "size_y": float(oi.bbox_size_mm[1]), "size_z": float(oi.bbox_size_mm[2]),
             "name": obj.name,
         }
-    _atomic_write_bytes(out_dir / "models_info.json", json.dumps(info, indent=2).encode())
+    write_bytes_atomic(out_dir / "models_info.json", json.dumps(info, indent=2).encode())
     return out_dir

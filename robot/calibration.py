@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from clon.errors import ClonError
-from clon.robot.files import atomic_write_json
+from clon.fileio import write_json_atomic
 from clon.robot.control_table import MAX_TICK, MOTOR_NAMES, SO101_MOTORS
 from clon.robot.kinematics import GRIPPER_LIMITS_DEG, SO101_JOINTS
 
@@ -117,7 +117,7 @@ class Calibration:
         return {name: asdict(c) for name, c in self.motors.items()}
 
     def save(self, path: str | Path) -> Path:
-        return atomic_write_json(path, self.to_json())
+        return write_json_atomic(path, self.to_json(), indent=4)
 
 
 def parse_calibration(data: object, source: str = "<memory>") -> Calibration:

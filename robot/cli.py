@@ -228,7 +228,7 @@ def _grab(image: str | None, camera: int | None):
 
 def _table_calibrate(args) -> int:
     from clon.errors import ClonError
-    from clon.robot.files import atomic_write_image
+    from clon.fileio import write_image_atomic
     from clon.robot.table import DEFAULT_LAYOUT, BaseToTable, MarkerLayout, calibrate_table, check_image
 
     if args.base_out and not args.base_xyz:
@@ -243,7 +243,7 @@ def _table_calibrate(args) -> int:
         if args.base_out:
             print(f"base-to-table transform -> {base.save(args.base_out)}")
     if args.check:
-        print(f"check image -> {atomic_write_image(args.check, check_image(frame, cal, layout, base=base))}")
+        print(f"check image -> {write_image_atomic(args.check, check_image(frame, cal, layout, base=base))}")
     return 0
 
 

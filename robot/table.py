@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from clon.errors import ClonError
-from clon.robot.files import atomic_write_json
+from clon.fileio import write_json_atomic
 
 
 class TableCalibrationError(ClonError):
@@ -109,7 +109,7 @@ class TableCalibration:
         }
 
     def save(self, path: str | Path) -> Path:
-        return atomic_write_json(path, self.to_json())
+        return write_json_atomic(path, self.to_json(), indent=4)
 
     @classmethod
     def load(cls, path: str | Path) -> "TableCalibration":
@@ -149,7 +149,7 @@ class BaseToTable:
         return {"kind": "clon.base_to_table", "xyz_m": list(self.xyz), "yaw_deg": self.yaw_deg}
 
     def save(self, path: str | Path) -> Path:
-        return atomic_write_json(path, self.to_json())
+        return write_json_atomic(path, self.to_json(), indent=4)
 
     @classmethod
     def load(cls, path: str | Path) -> "BaseToTable":

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.artifacts.bop import write_bytes_atomic
+from clon.fileio import write_image_atomic
 
 MASK_ALPHA = 0.45
 
@@ -52,13 +52,4 @@ def draw_overlay(rgb: np.ndarray, dets, title: str | None = None) -> np.ndarray:
 
 def write_overlay(path: str | os.PathLike, rgb: np.ndarray, dets, title: str | None = None) -> Path:
     """Draw and write the overlay PNG atomically."""
-    import cv2
-
-    img = draw_overlay(rgb, dets, title)
-    ok, buf = cv2.imencode(".png", img[..., ::-1])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, buf.tobytes())
-    return path
+    return write_image_atomic(path, draw_overlay(rgb, dets, title)[..., ::-1])

@@ -58,11 +58,11 @@ def test_files_round_trip_and_validate(tmp_path, scene):
 
 def test_check_image_and_cli(tmp_path, scene, capsys):
     from clon.cli import main
-    from clon.robot.files import atomic_write_image
+    from clon.fileio import write_image_atomic
 
     img = check_image(scene.image_bgr, calibrate_table(scene.image_bgr, DEFAULT_LAYOUT), DEFAULT_LAYOUT)
     assert img.shape == scene.image_bgr.shape and (img != scene.image_bgr).any(axis=2).mean() > 0.01
-    frame = atomic_write_image(tmp_path / "frame.png", scene.image_bgr)
+    frame = write_image_atomic(tmp_path / "frame.png", scene.image_bgr)
     rc = main(["robot", "table-calibrate", "--image", str(frame), "--out", str(tmp_path / "t.json"),
                "--check", str(tmp_path / "check.png"), "--base-xyz", "0.05", "0.2", "0", "--base-yaw", "-90",
                "--base-out", str(tmp_path / "b.json")])
