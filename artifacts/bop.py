@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -31,7 +30,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from clon.errors import ClonError
-from clon.fileio import write_bytes_atomic, write_json_atomic
+from clon.fileio import write_bytes_atomic
 
 IGNORE_VISIB_FRACT = 0.1  # BOP: GT with a visible fraction below this is ignored in AP
 TIME_TOLERANCE_S = 0.001  # BOP toolkit: all detections of one image must share `time` within this

@@ -11,7 +11,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from clon.fileio import write_bytes_atomic, write_json_atomic
-from clon.artifacts import bop
 from clon.benchmarks import evaluation as ev
 from clon.benchmarks import scaleout
 

@@ -82,20 +82,6 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _parse_weights(text: str):
-    from clon.errors import ClonError
-
-    if text in ("calibrated", "semantic", "equal"):
-        return text
-    try:
-        w = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        w = ()
-    if len(w) != 3:
-        raise ClonError(f"--weights: expected calibrated | semantic | equal | W_SEM,W_APP,W_GEO, got {text!r}")
-    return w
-
-
 def cmd_synth(args) -> int:
     from clon.benchmarks.synth import SynthConfig, synthesize
 
@@ -150,7 +136,9 @@ def cmd_eval(args) -> int:
     else:
         if not args.bundle:
             raise ClonError("clon eval: give --bundle BUNDLE.clon to run, or --results FILE.json to evaluate")
-        spec.config = {"prompt_set": args.prompt_set, "weights": _parse_weights(args.weights)}
+        from clon.runtime.detector import parse_weights
+
+        spec.config = {"prompt_set": args.prompt_set, "weights": parse_weights(args.weights)}
         records = _run(spec, es, out / f"work_{args.method}", args)
         bop.write_results(res_path, records)
         print(f"results: {res_path} ({len(records)} detections)")

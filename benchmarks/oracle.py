@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.fileio import write_bytes_atomic, write_json_atomic
+from clon.fileio import write_bytes_atomic
 from clon.artifacts import bop
 from clon.runtime.proposals import Proposals
 

@@ -14,7 +14,6 @@ Everything is a pure function of ``seed`` (each scene has its own generator seed
 
 from __future__ import annotations
 
-import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path

@@ -159,7 +159,7 @@ def _random_vocab_words() -> list[str]:
 
 def _random_tokenizer(vocab_size: int):
     """A CLIP-shaped byte-level BPE (``<|startoftext|> ... <|endoftext|>``, padded to 32) for random models."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
     tok = Tokenizer(models.BPE(unk_token=None))
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clon.artifacts.object_set import N_TEMPLATES, Templates
+from clon.artifacts.object_set import Templates
 from clon.errors import ClonError
 
 # LINEMOD intrinsics at 640 x 480 (CNOS template rendering), BRIEF section 1.

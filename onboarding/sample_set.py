@@ -9,7 +9,6 @@ size_* (plus a ``name`` field, which BOP readers ignore).
 from __future__ import annotations
 
 import json
-import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path

@@ -66,25 +66,11 @@ def register(sub) -> None:
     p.set_defaults(func=_serve)
 
 
-def _parse_weights(text: str):
-    from clon.runtime.detector import ConfigError
-
-    if text in ("calibrated", "semantic", "equal"):
-        return text
-    try:
-        w = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--weights {text!r}: expected calibrated, semantic, equal or 'w_sem,w_app,w_geo'") from None
-    if len(w) != 3:
-        raise ConfigError(f"--weights {text!r}: expected three comma-separated numbers")
-    return w
-
-
 def build_detector(args):
-    from clon.runtime.detector import Detector, DetectorConfig
+    from clon.runtime.detector import Detector, DetectorConfig, parse_weights
     from clon.runtime.sessions import SessionOptions
 
-    cfg = {"score_threshold": args.score_threshold, "prompt_set": args.prompt_set, "weights": _parse_weights(args.weights)}
+    cfg = {"score_threshold": args.score_threshold, "prompt_set": args.prompt_set, "weights": parse_weights(args.weights)}
     for name in ("tau_iou", "tau_match", "chunk_size"):
         if getattr(args, name) is not None:
             cfg[name] = getattr(args, name)

@@ -12,7 +12,7 @@ Every threshold is a named field of ``DetectorConfig`` with the paper/reference 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -106,6 +106,19 @@ def select_prompts(prompts: list[dict], prompt_set: str) -> np.ndarray:
     if "top1" in prompt_set:
         keep.update(i for _, i in top1.values())
     return np.array(sorted(keep), dtype=np.int64)
+
+
+def parse_weights(text: str) -> str | tuple[float, float, float]:
+    """The CLI form of ``DetectorConfig.weights``: a mode name or "w_sem,w_app,w_geo"."""
+    if text in WEIGHT_MODES:
+        return text
+    try:
+        w = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        w = ()
+    if len(w) != 3:
+        raise ConfigError(f"--weights {text!r}: expected {' | '.join(WEIGHT_MODES)} or three numbers W_SEM,W_APP,W_GEO")
+    return w
 
 
 def _manifest_weights(manifest: dict) -> tuple[float, float, float]:
@@ -312,7 +325,7 @@ class Detector:
 
         t0 = time.perf_counter()
         tb = self.templates
-        n, c = len(props), len(tb.obj_ids)
+        n = len(props)
         s_sem, best = scoring.semantic_scores(q_cls, tb.cls, cfg.top_k_sem)
         avail = np.tile(avail_img, (n, 1))
         s_app = s_geo = None
