@@ -4,8 +4,9 @@ Proposals of all prompts are pooled and consolidated with greedy NMS on *mask* I
 scoring mask survives, every lower one overlapping it with IoU > tau_iou is dropped. Box IoU would
 merge an object with its neighbour in clutter; mask IoU does not.
 
-``mask_nms`` is the numba kernel used at run time: it compares a pair only inside the overlap of the
-two masks' tight boxes, so the cost is proportional to the overlapping area, not to N^2 H W.
+``mask_nms`` is the numba kernel used at run time: masks are read as 64-bit words (8 pixels each),
+tight boxes and areas come from one pass that skips empty words, and a pair is compared only inside
+the overlap of the two boxes, so the cost follows the overlapping area, not N^2 H W.
 ``mask_nms_reference`` is the plain numpy definition (full IoU matrix); tests assert both return the
 same keep list.
 
@@ -68,26 +69,57 @@ def mask_nms_reference(masks: np.ndarray, scores: np.ndarray, tau_iou: float = T
     return np.asarray(keep, dtype=np.int64)
 
 
-def tight_boxes(masks: np.ndarray) -> np.ndarray:
-    """Inclusive tight boxes [N,4] int64 (y0, x0, y1, x1) of bool masks; (0,0,-1,-1) for an empty mask."""
-    masks = np.asarray(masks, dtype=bool)
-    n = masks.shape[0]
-    out = np.zeros((n, 4), dtype=np.int64)
-    out[:, 2:] = -1
-    rows = masks.any(axis=2)
-    cols = masks.any(axis=1)
-    for k in range(n):
-        r = np.flatnonzero(rows[k])
-        if r.size:
-            c = np.flatnonzero(cols[k])
-            out[k] = (r[0], c[0], r[-1], c[-1])
-    return out
+_BYTE_SUM = np.uint64(0x0101010101010101)  # (v * _BYTE_SUM) >> 56 = sum of the 8 bytes of v (each 0/1)
 
 
 @numba.njit(cache=True, nogil=True)
-def _nms_kernel(masks, order, boxes, areas, tau_iou):
+def _byte_sum(v):
+    return (v * _BYTE_SUM) >> np.uint64(56)
+
+
+@numba.njit(cache=True, nogil=True)
+def _boxes_areas_kernel(words):
+    """Tight boxes (y0, x0, y1, x1) and pixel counts from bool masks viewed as uint64 words [N,H,W/8].
+
+    Proposal masks are sparse, so skipping zero words (8 pixels at a time) is what makes this cheap.
+    """
+    n, h, nw = words.shape
+    boxes = np.zeros((n, 4), dtype=np.int64)
+    areas = np.zeros(n, dtype=np.int64)
+    for k in range(n):
+        y0, x0, y1, x1, a = h, 8 * nw, -1, -1, 0
+        for y in range(h):
+            row_any = False
+            for q in range(nw):
+                v = words[k, y, q]
+                if v == 0:
+                    continue
+                a += int(_byte_sum(v))
+                row_any = True
+                for b in range(8):  # little endian: byte b of word q is pixel 8q + b
+                    if (v >> np.uint64(8 * b)) & np.uint64(0xFF):
+                        x0 = min(x0, 8 * q + b)
+                        break
+                for b in range(7, -1, -1):
+                    if (v >> np.uint64(8 * b)) & np.uint64(0xFF):
+                        x1 = max(x1, 8 * q + b)
+                        break
+            if row_any:
+                y0 = min(y0, y)
+                y1 = y
+        if a == 0:
+            boxes[k, 2] = -1
+            boxes[k, 3] = -1
+        else:
+            boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3] = y0, x0, y1, x1
+        areas[k] = a
+    return boxes, areas
+
+
+@numba.njit(cache=True, nogil=True)
+def _nms_kernel(words, order, boxes, areas, tau_iou):
     n = order.shape[0]
-    suppressed = np.zeros(masks.shape[0], dtype=np.bool_)
+    suppressed = np.zeros(words.shape[0], dtype=np.bool_)
     keep = np.empty(n, dtype=np.int64)
     n_keep = 0
     for a in range(n):
@@ -108,15 +140,23 @@ def _nms_kernel(masks, order, boxes, areas, tau_iou):
             x1 = min(boxes[i, 3], boxes[j, 3])
             if y0 > y1 or x0 > x1:
                 continue  # disjoint boxes: IoU 0, never suppressed (tau_iou >= 0)
+            # every pixel set in both masks lies in both boxes, so the word-aligned overlap is exact
             inter = 0
             for y in range(y0, y1 + 1):
-                for x in range(x0, x1 + 1):
-                    if masks[i, y, x] and masks[j, y, x]:
-                        inter += 1
+                for q in range(x0 // 8, x1 // 8 + 1):
+                    inter += int(_byte_sum(words[i, y, q] & words[j, y, q]))
             union = areas[i] + areas[j] - inter
             if union > 0 and inter / union > tau_iou:
                 suppressed[j] = True
     return keep[:n_keep]
+
+
+def _as_words(masks: np.ndarray) -> np.ndarray:
+    """bool [N,H,W] -> uint64 [N,H,ceil(W/8)] view (a zero-padded copy only when W % 8 != 0)."""
+    n, h, w = masks.shape
+    if w % 8:
+        masks = np.pad(masks, ((0, 0), (0, 0), (0, 8 - w % 8)))
+    return np.ascontiguousarray(masks).view(np.uint8).view(np.uint64)
 
 
 def mask_nms(masks: np.ndarray, scores: np.ndarray, tau_iou: float = TAU_IOU) -> np.ndarray:
@@ -126,6 +166,6 @@ def mask_nms(masks: np.ndarray, scores: np.ndarray, tau_iou: float = TAU_IOU) ->
     masks, scores = _check(masks, scores)
     if len(scores) == 0:
         return np.zeros(0, dtype=np.int64)
-    masks = np.ascontiguousarray(masks)
-    areas = masks.reshape(len(masks), -1).sum(axis=1).astype(np.int64)
-    return _nms_kernel(masks, score_order(scores).astype(np.int64), tight_boxes(masks), areas, float(tau_iou))
+    words = _as_words(masks)
+    boxes, areas = _boxes_areas_kernel(words)
+    return _nms_kernel(words, score_order(scores).astype(np.int64), boxes, areas, float(tau_iou))

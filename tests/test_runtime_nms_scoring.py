@@ -18,9 +18,10 @@ def _random_masks(rng, n, h, w):
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("tau", [0.0, 0.3, 0.5, 0.8])
-def test_mask_nms_matches_numpy_reference(seed, tau):
+@pytest.mark.parametrize("width", [64, 61])  # 61: not a whole number of 8-pixel words
+def test_mask_nms_matches_numpy_reference(seed, tau, width):
     rng = np.random.default_rng(seed)
-    masks = _random_masks(rng, 40, 48, 64)
+    masks = _random_masks(rng, 40, 48, width)
     masks[3] = False  # an empty mask
     masks[7] = masks[5]  # an exact duplicate (IoU 1)
     scores = rng.random(40).round(1)  # many ties -> exercises the tie order
@@ -31,6 +32,20 @@ def test_mask_nms_matches_numpy_reference(seed, tau):
     iou = mask_iou_matrix(masks[keep])
     np.fill_diagonal(iou, 0)
     assert iou.max(initial=0) <= tau
+
+
+def test_word_kernel_boxes_and_areas_match_numpy():
+    from clon.runtime.nms import _as_words, _boxes_areas_kernel
+
+    rng = np.random.default_rng(7)
+    masks = _random_masks(rng, 12, 30, 45)
+    masks[2] = False
+    boxes, areas = _boxes_areas_kernel(_as_words(masks))
+    assert areas.tolist() == masks.reshape(12, -1).sum(axis=1).tolist()
+    for k, m in enumerate(masks):
+        ys, xs = np.nonzero(m)
+        want = [ys.min(), xs.min(), ys.max(), xs.max()] if len(ys) else [0, 0, -1, -1]
+        assert boxes[k].tolist() == want
 
 
 def test_mask_nms_hand_case():
