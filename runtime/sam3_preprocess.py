@@ -14,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 
 from clon.errors import ClonError
-from clon.runtime.descriptors import _aa_weights
+from clon.runtime.resize import aa_weights
 
 SAM3_SIZE = 1008
 SAM3_MEAN = (0.5, 0.5, 0.5)
@@ -40,7 +40,7 @@ class Sam3Prep:
 
 @lru_cache(maxsize=8)
 def _weights(in_size: int, out_size: int) -> np.ndarray:
-    return _aa_weights(in_size, out_size).astype(np.float32)
+    return aa_weights(in_size, out_size).astype(np.float32)
 
 
 def check_rgb(rgb) -> np.ndarray:

@@ -153,12 +153,15 @@ def depth_centroids(masks: np.ndarray, depth_mm: np.ndarray, K: np.ndarray) -> t
 def project_box(points_cam_mm: np.ndarray, K: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray | None:
     """xyxy box of points [M,3] (camera frame, mm) projected with K, clipped to the image.
 
+    K puts pixel centres at integer coordinates (OpenCV), while proposal boxes (``mask_boxes``, x1/y1
+    exclusive; SAM 3's normalised boxes) put pixel *edges* at integers: pixel u spans [u, u + 1]. The
+    projection is shifted by +0.5 px into that convention so the IoU compares like with like.
     Points behind the camera are ignored; None if none is in front or the box is empty after clipping.
     """
     p = points_cam_mm[points_cam_mm[:, 2] > 1e-6]
     if len(p) == 0:
         return None
-    uv = (p @ np.asarray(K, dtype=np.float64).T)[:, :2] / p[:, 2:3]
+    uv = (p @ np.asarray(K, dtype=np.float64).T)[:, :2] / p[:, 2:3] + 0.5
     h, w = image_hw
     x0, y0 = np.clip(uv.min(axis=0), 0, [w, h])
     x1, y1 = np.clip(uv.max(axis=0), 0, [w, h])

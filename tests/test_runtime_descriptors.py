@@ -5,7 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clon.runtime.descriptors import CropPrep, DescriptorExtractor, cnos_crop, crop_box, resize_aa, scaled_size
+from clon.runtime.descriptors import CropPrep, DescriptorExtractor, cnos_crop, crop_box, scaled_size
+from clon.runtime.resize import resize_aa
 from clon.runtime.sessions import make_session
 from clon.runtime.toy import toy_dinov3_graph
 
