@@ -122,16 +122,39 @@ def test_geometric_score_hand_case_and_per_pair_zero():
     # a flat 20x20 mm square at z=0 in the model frame, identity rotation, 500 mm away
     pts = np.array([[x, y, 0] for x in (-10, 10) for y in (-10, 10)], np.float32)
     R = np.eye(3)[None, None]  # [C=1,V=1]
-    # projected box: 50 +- 100*10/500 = [48, 52]
+    # projected: 50 +- 100*10/500 = [48, 52] in pixel-centre coordinates = [48.5, 52.5] in the
+    # pixel-edge convention of proposal boxes
     t = np.array([[0, 0, 500.0], [0, 0, 500.0]])
-    boxes = np.array([[48, 48, 52, 52], [49, 48, 53, 52]], np.float32)
+    boxes = np.array([[48.5, 48.5, 52.5, 52.5], [49.5, 48.5, 53.5, 52.5]], np.float32)
     s = scoring.geometric_scores(boxes, t, np.array([True, True]), np.zeros((2, 1), int), R, pts[None], K, (100, 100))
     assert s[0, 0] == pytest.approx(1.0, abs=1e-6)
     assert s[1, 0] == pytest.approx(12 / 20, abs=1e-6)  # overlap 3x4=12, union 16+16-12=20
     # a proposal far away scores 0 for itself only (no image-wide zeroing)
-    boxes2 = np.array([[48, 48, 52, 52], [90, 90, 99, 99]], np.float32)
+    boxes2 = np.array([[48.5, 48.5, 52.5, 52.5], [90, 90, 99, 99]], np.float32)
     s2 = scoring.geometric_scores(boxes2, t, np.array([True, True]), np.zeros((2, 1), int), R, pts[None], K, (100, 100))
     assert s2[0, 0] == pytest.approx(1.0, abs=1e-6) and s2[1, 0] == 0.0
+
+
+def test_geometric_score_matches_the_mask_box_convention():
+    """A perfectly posed model scores S_geo = 1 against the box of the mask it would produce.
+
+    K has pixel centres at integers; a pixel is object when its centre is covered. A 25 x 25 mm square
+    500 mm away (f = 100) spans [47.5, 52.5] around the principal point 50, so it covers the pixel
+    centres 48..52 and its mask box (x1 exclusive) is [48, 53]. Without the half-pixel shift the
+    projection [47.5, 52.5] scores only (4.5/5.5)^2 = 0.67.
+    """
+    from clon.runtime.descriptors import mask_boxes
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    pts = np.array([[x, y, 0] for x in (-12.5, 12.5) for y in (-12.5, 12.5)], np.float32)
+    t = np.array([[0, 0, 500.0]])
+    u = np.arange(100)
+    inside = (u >= 47.5) & (u <= 52.5)
+    mask = (inside[:, None] & inside[None, :])[None]
+    box = mask_boxes(mask)
+    np.testing.assert_array_equal(box[0], [48, 48, 53, 53])
+    s = scoring.geometric_scores(box, t, np.array([True]), np.zeros((1, 1), int), np.eye(3)[None, None], pts[None], K, (100, 100))
+    assert s[0, 0] == pytest.approx(1.0, abs=1e-6)
 
 
 def test_renormalised_weights_and_fusion():
