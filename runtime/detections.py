@@ -69,6 +69,14 @@ class Detections:
     def _xywh(b) -> list[float]:
         return [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])]
 
+    @staticmethod
+    def _bop_xywh(b) -> list[float]:
+        """BOP's box convention (toolkit ``calc_2d_bbox``: w = x_max - x_min of the pixel indices, as in
+        every GT ``bbox_obj``/``bbox_visib``) from an x1/y1-exclusive pixel box: one pixel less than
+        ``_xywh``. Without it a perfect mask box is 1 px too wide and high for the GT, which costs the
+        0.9/0.95 IoU thresholds on objects below ~20/40 px."""
+        return [float(b[0]), float(b[1]), max(float(b[2] - b[0]) - 1.0, 0.0), max(float(b[3] - b[1]) - 1.0, 0.0)]
+
     def to_records(self, with_masks: bool = False) -> list[dict]:
         """[{category_id, name, bbox [x,y,w,h], score, ...}] — what the client/robot use."""
         out = []
@@ -88,14 +96,15 @@ class Detections:
         return out
 
     def to_bop(self, scene_id: int, image_id: int, time_s: float | None = None) -> list[dict]:
-        """BOP detection results: {scene_id, image_id, category_id, bbox xywh, score, time, segmentation RLE}."""
+        """BOP detection results: {scene_id, image_id, category_id, bbox xywh (BOP convention, see
+        ``_bop_xywh``), score, time, segmentation RLE}."""
         t = self.time_s if time_s is None else float(time_s)
         return [
             {
                 "scene_id": int(scene_id),
                 "image_id": int(image_id),
                 "category_id": int(self.object_ids[i]),
-                "bbox": self._xywh(self.boxes_xyxy[i]),
+                "bbox": self._bop_xywh(self.boxes_xyxy[i]),
                 "score": float(self.scores[i]),
                 "time": t,
                 "segmentation": mask_to_rle(self.masks[i]),

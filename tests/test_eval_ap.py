@@ -148,3 +148,26 @@ def test_report_outputs(tmp_path):
     md = paths["md"].read_text()
     assert "| bbox | 1.000 |" in md and "| 0-10% | 0/1 | 0.0% |" in md
     assert paths["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("side", [8, 20, 33])
+def test_detector_bop_boxes_use_the_gt_box_convention(side):
+    """A detection whose mask IS the GT mask gets bbox AP 1 at every IoU threshold, also on small
+    objects: ``Detections.to_bop`` writes BOP's ``w = x_max - x_min`` (the convention ``clon synth``
+    and the BOP toolkit use for ``bbox_obj``/``bbox_visib``), not the mask box's ``x_max + 1 - x_min``."""
+    from clon.benchmarks.synth import bop_bbox
+    from clon.runtime.descriptors import mask_boxes
+    from clon.runtime.detections import Detections
+
+    m = np.zeros((H, W), bool)
+    m[40 : 40 + side, 70 : 70 + side + 3] = True
+    gt_box = bop_bbox(m)
+    es = _set([ev.GtEntry(1, 0, 0, 1, [float(v) for v in gt_box], [float(v) for v in gt_box], bop.mask_to_rle(m), int(m.sum()), 1.0)])
+    z = np.zeros(1, np.float32)
+    dets = Detections(boxes_xyxy=mask_boxes(m[None]), masks=m[None], scores=np.ones(1, np.float32), object_ids=np.ones(1, np.int64),
+                      object_names=["a"], s_sem=z, s_app=z, s_geo=z, proposal_scores=z, prompt_ids=np.zeros(1, np.int32),
+                      timings={"total": 1.0}, image_hw=(H, W))
+    recs = dets.to_bop(1, 0)
+    assert recs[0]["bbox"] == [float(v) for v in gt_box]
+    assert ev.coco_ap(es, recs).ap == pytest.approx(1.0)
+    assert ev.coco_ap(es, recs, "segm").ap == pytest.approx(1.0)

@@ -1,12 +1,12 @@
 """Pipeline-correctness check without foundation weights, Ray scale-out, resume, and `clon eval`.
 
-Bar (measured on this set: segm AP 1.000, bbox AP 0.911, shuffled ids 0.000): the oracle proposals ARE the GT
+Bar (measured on this set: segm AP 1.000, bbox AP 0.972, shuffled ids 0.000): the oracle proposals ARE the GT
 visible masks, so every correctly labelled proposal has mask IoU 1. The colour-histogram descriptor
 separates the four object colours (class-token cosine ~0 across colours, ~1 within), and the grey
 distractors match no object well. Segm AP below 0.9 therefore means a bug somewhere in
 scoring -> assignment -> BOP JSON -> evaluator. Box AP is lower by construction (amodal GT boxes vs
-boxes of visible masks, and BOP's ``xmax - xmin`` box width vs the mask box's ``+1`` cost the 0.95
-IoU threshold on 20-40 px objects), so its bar is 0.8. Shuffled object ids must fall below 0.1.
+boxes of visible masks; the results use BOP's ``xmax - xmin`` box width like the GT, see
+``Detections.to_bop``), so its bar is 0.8. Shuffled object ids must fall below 0.1.
 """
 
 from __future__ import annotations
