@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from clon.errors import ClonError
+from clon.fileio import write_text_atomic
 
 SCHEMA = "clon.bench/1"
 RANDOM_NOTE = "random weights: timings are real, detections are not"
@@ -521,6 +522,20 @@ def _stage_dict(timings: dict) -> dict:
     return out
 
 
+REFERENCE_SCALED_STAGES = ("image_encoder", "text_encoder", "prompt_decoding", "mask_upsampling")
+
+
+def _scaled_total(stages: dict, extra: dict) -> dict:
+    """With ``--reference-prompts N`` the reference proposer reports its per-prompt stages already
+    scaled by P/N, but the detector's measured total covers only the N prompts run: add the
+    unmeasured (P - N) prompts' share so the total matches its stages."""
+    scale = float(extra.get("time_scale", 1.0) or 1.0)
+    if scale != 1.0:
+        scaled = sum(stages.get(k, 0.0) for k in REFERENCE_SCALED_STAGES)
+        stages["total"] += scaled * (1.0 - 1.0 / scale)
+    return stages
+
+
 def _image_measure(run, repeats: int, warmup: int, reset_ok: bool, gpu: bool = False):
     """Warm-up (untimed) then ``repeats`` timed images; per image stage timings, counts, peak RSS (and
     GPU memory: torch's peak allocation, or what nvidia-smi shows this process holding for onnxruntime)."""
@@ -597,7 +612,7 @@ def run_worker(spec: dict) -> dict:
         def run():
             dets = det(rgb, depth_mm=depth, K=K)
             extra = dict(getattr(proposer, "last_info", {}) or {})
-            return _stage_dict(dets.timings), dict(dets.counts), extra
+            return _scaled_total(_stage_dict(dets.timings), extra), dict(dets.counts), extra
 
         samples = _image_measure(run, int(spec["repeats"]), int(spec["warmup"]) if not rows else int(spec.get("warmup_later", spec["warmup"])), reset_ok,
                                  spec.get("device") == "cuda")
@@ -1199,17 +1214,11 @@ def plot_report(rep: dict, path: Path) -> Path | None:
     return path
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_outputs(rep: dict, out_dir: Path) -> dict[str, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"json": out_dir / "bench.json", "markdown": out_dir / "bench.md", "png": out_dir / "bench.png"}
-    _atomic_write(paths["json"], json.dumps(rep, indent=1, default=float))
-    _atomic_write(paths["markdown"], report_markdown(rep))
+    write_text_atomic(paths["json"], json.dumps(rep, indent=1, default=float))
+    write_text_atomic(paths["markdown"], report_markdown(rep))
     if plot_report(rep, paths["png"]) is None:
         paths.pop("png")
     return paths
@@ -1316,7 +1325,7 @@ def _main(argv: list[str]) -> int:
     except ClonError as exc:
         print(f"clon: error: {exc}", file=sys.stderr)
         return 2
-    _atomic_write(Path(argv[2]), json.dumps(result, indent=1, default=float))
+    write_text_atomic(Path(argv[2]), json.dumps(result, indent=1, default=float))
     return 0
 
 

@@ -4,9 +4,10 @@ prompts) and mask head (only for prompts/queries that survive the score threshol
 The wrappers re-use the transformers submodules and reproduce ``Sam3Model.forward`` for text prompts;
 two deliberate deviations keep the per-prompt cost down, both exact up to float rounding:
 
-* the text-conditioned DETR encoder's self-attention is computed in query chunks (peak memory
-  [P, heads, chunk, g^2] instead of [P, heads, g^2, g^2]) and, for the first layer, once for the
-  image (it does not depend on the prompt yet) and then broadcast over the P prompts;
+* attention is computed in query chunks: in the ViT backbone (peak [heads, chunk, g^2] instead of
+  [heads, g^2, g^2] in its global layers) and in the text-conditioned DETR encoder (peak
+  [P, heads, chunk, g^2]), whose first layer's self-attention also runs once for the image (it does
+  not depend on the prompt yet) and is then broadcast over the P prompts;
 * the mask head (prompt cross-attention, pixel decoder, instance projection, query dot product) is its
   own graph, run for the kept queries only; the semantic-seg head is not exported (unused).
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import torch
@@ -49,29 +51,65 @@ def _additive_mask(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return torch.zeros(valid.shape, dtype=dtype).masked_fill(~valid, torch.finfo(dtype).min)
 
 
-def lean_attention(attn, query, key, value, bias=None, chunk: int | None = None) -> torch.Tensor:
-    """``Sam3Attention.forward`` with the score matrix built ``chunk`` query rows at a time.
+def chunked_softmax_attention(q, k, v, scaling: float, bias=None, chunk: int | None = None) -> torch.Tensor:
+    """softmax(q k^T * scaling + bias) v for [B, heads, L, d] tensors, ``chunk`` query rows at a time.
 
     Softmax is per query row, so chunking over queries is exact; the exported graph then never holds
-    more than [B, heads, chunk, Lk] scores at once.
+    more than [B, heads, chunk, Lk] scores at once. ``bias`` broadcasts over the query rows or has one
+    row per query.
     """
+    lq = q.shape[2]
+    step = lq if not chunk or chunk >= lq else chunk
+    kt = k.transpose(2, 3)
+    outs = []
+    for s in range(0, lq, step):
+        w = torch.matmul(q[:, :, s : s + step], kt) * scaling
+        if bias is not None:
+            w = w + (bias[:, :, s : s + step] if bias.shape[-2] == lq and lq > 1 else bias)
+        outs.append(torch.matmul(torch.softmax(w, dim=-1), v))
+    return outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
+
+
+def lean_attention(attn, query, key, value, bias=None, chunk: int | None = None) -> torch.Tensor:
+    """``Sam3Attention.forward`` (DETR encoder) with chunked scores (see ``chunked_softmax_attention``)."""
     b, lq, _ = query.shape
     lk = key.shape[1]
     h, d = attn.num_attention_heads, attn.head_dim
     q = attn.q_proj(query).view(b, lq, h, d).transpose(1, 2)
     k = attn.k_proj(key).view(b, lk, h, d).transpose(1, 2)
     v = attn.v_proj(value).view(b, lk, h, d).transpose(1, 2)
-    kt = k.transpose(2, 3)
-    step = lq if not chunk or chunk >= lq else chunk
-    outs = []
-    for s in range(0, lq, step):
-        w = torch.matmul(q[:, :, s : s + step], kt) * attn.scaling
-        if bias is not None:
-            w = w + bias
-        outs.append(torch.matmul(torch.softmax(w, dim=-1), v))
-    out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
-    out = out.transpose(1, 2).reshape(b, lq, h * d)
-    return attn.o_proj(out)
+    out = chunked_softmax_attention(q, k, v, attn.scaling, bias, chunk)
+    return attn.o_proj(out.transpose(1, 2).reshape(b, lq, h * d))
+
+
+CHUNKED_EAGER = "clon_chunked_eager"
+
+
+@contextmanager
+def chunked_vision_attention(sam3, chunk: int | None):
+    """Export the ViT backbone with chunked eager attention (its global layers attend over all g^2
+    = 5184 tokens at full size: [16, 5184, 5184] scores, 1.7 GB per layer, otherwise).
+
+    Registered as a transformers attention implementation and switched on only for the backbone's
+    attention modules, and only while exporting, so parity still compares against stock eager.
+    """
+    from transformers import AttentionInterface
+
+    def attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, **kwargs):
+        scale = scaling if scaling is not None else query.size(-1) ** -0.5
+        return chunked_softmax_attention(query, key, value, scale, attention_mask, chunk).transpose(1, 2).contiguous(), None
+
+    AttentionInterface.register(CHUNKED_EAGER, attention)
+    configs = {id(m.config): m.config for m in sam3.vision_encoder.modules()
+               if type(m).__name__ == "Sam3ViTRoPEAttention"}.values()
+    saved = [(c, c._attn_implementation) for c in configs]
+    try:
+        for c, _ in saved:
+            c._attn_implementation = CHUNKED_EAGER
+        yield
+    finally:
+        for c, impl in saved:
+            c._attn_implementation = impl
 
 
 # ------------------------------------------------------------------------------------- wrappers
@@ -291,9 +329,10 @@ def export_sam3(sam3, out_dir: Path, attn_chunk: int | None = DEFAULT_ATTN_CHUNK
     paths = {}
     for name, (module, ins, outs, dyn) in specs.items():
         t0 = time.perf_counter()
-        meta = _metadata(name, {**info, "attn_chunk": attn_chunk if name == "sam3_decoder" else None})
-        paths[name] = export_graph(module.eval(), [ex[k] for k in ins], out_dir / "models" / f"{name}.onnx",
-                                   ins, outs, dyn, meta)
+        meta = _metadata(name, {**info, "attn_chunk": attn_chunk if name in ("sam3_vision", "sam3_decoder") else None})
+        with chunked_vision_attention(sam3, attn_chunk) if name == "sam3_vision" else nullcontext():
+            paths[name] = export_graph(module.eval(), [ex[k] for k in ins], out_dir / "models" / f"{name}.onnx",
+                                       ins, outs, dyn, meta)
         if progress:
             progress(name, time.perf_counter() - t0)
     return paths

@@ -32,11 +32,17 @@ class ProviderError(ClonError):
 
 @dataclass(frozen=True)
 class SessionOptions:
-    """How every graph of a bundle is run. ``threads=None`` lets onnxruntime use all cores."""
+    """How every graph of a bundle is run. ``threads=None`` lets onnxruntime use all cores.
+
+    ``mem_arena`` is off by default: with onnxruntime's CPU arena each session keeps the peak of every
+    run it has seen (the SAM 3 vision graph alone grows to 7.6 GB over two images at full size, against
+    5.0 GB without the arena, and runs no slower without it).
+    """
 
     providers: tuple[str, ...] = ("cpu",)
     threads: int | None = None
     opt_level: str = "all"
+    mem_arena: bool = False
 
     def __post_init__(self) -> None:
         if self.opt_level not in OPT_LEVELS:
@@ -74,6 +80,7 @@ def make_session(model: str | os.PathLike | bytes, options: SessionOptions | Non
     options = options or SessionOptions()
     so = ort.SessionOptions()
     so.graph_optimization_level = OPT_LEVELS[options.opt_level]
+    so.enable_cpu_mem_arena = bool(options.mem_arena)
     if options.threads:
         so.intra_op_num_threads = options.threads
         so.inter_op_num_threads = 1

@@ -176,3 +176,14 @@ def test_micro_inputs_and_nms_agreement():
     from clon.runtime import cues
 
     assert micro.hs_entropy_numpy(rgb, mask) == pytest.approx(cues.hs_entropy(rgb, mask), abs=1e-12)
+
+
+def test_reference_total_includes_the_prompts_it_did_not_run():
+    """--reference-prompts N: stages arrive scaled by P/N; the measured total must be scaled to match."""
+    from clon.benchmarks.latency import _scaled_total
+
+    measured = {"preprocess": 1.0, "image_encoder": 40.0, "text_encoder": 0.0, "prompt_decoding": 10.0,
+                "mask_upsampling": 0.0, "nms": 0.5, "total": 1.0 + 8.0 + 2.0 + 0.5}  # 2 of 10 prompts run
+    out = _scaled_total(dict(measured), {"time_scale": 5.0, "prompts_run": 2})
+    assert out["total"] == pytest.approx(1.0 + 40.0 + 10.0 + 0.5)
+    assert _scaled_total(dict(measured), {})["total"] == measured["total"]  # nothing to scale
