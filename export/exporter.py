@@ -22,6 +22,7 @@ class ExportOptions:
     parity_tolerance: float | None = 1e-4  # None skips the check
     workdir: str | None = None
     seed: int = 0
+    attn_chunk: int | None = 1024  # = sam3_onnx.DEFAULT_ATTN_CHUNK: query rows per attention score block; None = unchunked
 
 
 def _step(msg: str) -> float:
@@ -44,7 +45,7 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
     with tempfile.TemporaryDirectory(prefix="clon-export-", dir=opts.workdir) as tmp:
         graph_dir = Path(opts.workdir) / "graphs" if opts.workdir else Path(tmp)
         t = _step(f"exporting ONNX graphs ({opts.precision}) to {graph_dir}")
-        exported = export_all(sam3, dinov3, graph_dir, precision=opts.precision)
+        exported = export_all(sam3, dinov3, graph_dir, precision=opts.precision, attn_chunk=opts.attn_chunk)
         _step(f"exported {', '.join(exported.graphs)} in {time.perf_counter() - t:.1f} s")
         parity = {}
         if opts.parity_tolerance is not None:

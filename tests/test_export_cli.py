@@ -1,0 +1,67 @@
+"""`clon export` end to end, the way a user runs it: onboarded folder -> tiny random models ->
+ONNX graphs -> parity -> precomputation -> one bundle that `clon bundle inspect` and the runtime read."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from clon.cli import main
+
+
+@pytest.fixture(scope="module")
+def cube_set(tmp_path_factory):
+    import pybullet_data
+
+    out = tmp_path_factory.mktemp("cube_set") / "objects"
+    cube = Path(pybullet_data.getDataPath()) / "cube.obj"  # a 2 m cube in the wheel; call it cm -> 20 mm
+    assert main(["onboard", str(cube), "--units", "cm", "--names", "cube", "--out", str(out), "--no-previews"]) == 0
+    return out
+
+
+def test_export_random_tiny_writes_a_checked_bundle(cube_set, tmp_path, capsys):
+    from clon.artifacts.bundle import read_bundle
+    from clon.runtime.detector import Detector
+
+    out = tmp_path / "cube.clon"
+    assert main(["export", str(cube_set), "--random-tiny", "--out", str(out), "--attn-chunk", "16"]) == 0
+    err = capsys.readouterr().err
+    assert "RANDOM WEIGHTS" in err and "parity ok" in err
+    bundle = read_bundle(out, cache_dir=tmp_path / "cache")
+    m = bundle.manifest
+    assert m["random_weights"] is True and m["models"]["sam3"]["random_weights"] is True
+    assert set(m["graphs"]) == {"sam3_vision", "sam3_text", "sam3_decoder", "sam3_mask", "dinov3"}
+    assert all(err < 1e-3 for g in m["parity"].values() for err in g.values())
+    assert [p["text"] for p in m["prompts"]][:2] == ["object", "small object"]
+    assert m["objects"][0]["name"] == "cube" and m["cues"]["w_sem"] + m["cues"]["w_app"] + m["cues"]["w_geo"] == pytest.approx(1.0)
+    assert bundle.arrays["prompt_features"].shape[0] == len(m["prompts"])
+    assert bundle.arrays["template_cls"].shape[:2] == (1, 42)
+    bundle.verify_all()
+
+    assert main(["bundle", "inspect", str(out)]) == 0
+    assert "RANDOM weights" in capsys.readouterr().out
+
+    det = Detector.from_bundle(out)  # the runtime opens what the exporter wrote
+    assert det.random_weights and len(det.prompt_ids) == len(m["prompts"])
+
+
+def test_export_refuses_a_folder_that_is_not_an_object_set_before_loading_models(tmp_path, capsys):
+    (tmp_path / "not_a_set").mkdir()
+    code = main(["export", str(tmp_path / "not_a_set"), "--random-tiny", "--out", str(tmp_path / "x.clon")])
+    err = capsys.readouterr().err
+    assert code == 2 and "clon: error:" in err and "not_a_set" in err
+    assert "Traceback" not in err and not (tmp_path / "x.clon").exists()
+
+
+def test_export_without_models_names_the_missing_flag(cube_set, tmp_path, capsys):
+    assert main(["export", str(cube_set), "--out", str(tmp_path / "x.clon")]) == 2
+    assert "--sam3" in capsys.readouterr().err
+
+
+def test_bundle_inspect_names_a_bad_file(tmp_path, capsys):
+    bad = tmp_path / "bad.clon"
+    bad.write_text(json.dumps({"not": "a zip"}))
+    assert main(["bundle", "inspect", str(bad)]) == 2
+    assert "not a zip" in capsys.readouterr().err
