@@ -966,23 +966,24 @@ def _row_index(results: list[dict]) -> dict[tuple[str, int], dict]:
 
 
 def projection(rows_by_p: dict[int, dict], kind: str):
-    """t(P) for a path from its measured rows: a line through (P, total) over >= 2 sizes, else from the
-    one row's parts (per-prompt stages scale with P, the rest is fixed). Returns callable or None."""
+    """t(P) for a path from its measured rows: a line through (P, total) over >= 2 sizes when it rises
+    with P, else from the largest row's parts (per-prompt stages scale with P, the rest is fixed).
+    Returns callable or None."""
     if not rows_by_p:
         return None
     ps = sorted(rows_by_p)
     totals = [_med(rows_by_p[p]) for p in ps]
     fit = linear_fit(ps, totals)
-    if fit is not None:
+    if fit is not None and fit[1] > 0:  # a non-increasing fit is timing noise (tiny graphs): use the parts
         a, b = fit
         return lambda p: a + b * p
-    p0, row = ps[0], rows_by_p[ps[0]]
+    p0, row = ps[-1], rows_by_p[ps[-1]]
     per_prompt = ("image_encoder", "text_encoder", "prompt_decoding", "mask_decoding", "mask_upsampling") if kind == "reference" \
         else ("prompt_decoding", "mask_decoding", "mask_upsampling")
     if kind == "floor":
         per_prompt = ("prompt_decoding", "mask_decoding")
     var = sum(_med(row, s) or 0.0 for s in per_prompt)
-    fixed = totals[0] - var
+    fixed = totals[-1] - var
     return lambda p: fixed + var * p / p0
 
 

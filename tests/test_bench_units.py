@@ -187,3 +187,15 @@ def test_reference_total_includes_the_prompts_it_did_not_run():
     out = _scaled_total(dict(measured), {"time_scale": 5.0, "prompts_run": 2})
     assert out["total"] == pytest.approx(1.0 + 40.0 + 10.0 + 0.5)
     assert _scaled_total(dict(measured), {})["total"] == measured["total"]  # nothing to scale
+
+
+def test_projection_ignores_a_falling_fit_from_timing_noise():
+    """Two noisy tiny sizes can give a negative slope; the projection then comes from the parts."""
+    def row(p, total, decode):
+        return {"prompts": p, "stages": {"total": {"median": total}, "prompt_decoding": {"median": decode},
+                                         "mask_decoding": {"median": 0.0}, "mask_upsampling": {"median": 0.0}}}
+
+    f = latency.projection({6: row(6, 1.30, 0.6), 10: row(10, 1.25, 1.0)}, "clon")
+    assert f(122) == pytest.approx(0.25 + 1.0 * 122 / 10)  # fixed 0.25 s + 0.1 s per prompt, from P=10
+    rising = latency.projection({6: row(6, 1.0, 0.6), 10: row(10, 2.0, 1.0)}, "clon")
+    assert rising(14) == pytest.approx(3.0)  # the line through both sizes
