@@ -296,11 +296,9 @@ def synthetic_memory(n_objects: int) -> list[tuple[str, list[str]]]:
 
 def prompt_table(memory: list[tuple[str, list[str]]]) -> list[dict]:
     """Generic prompts first, then each object's phrases: the first C objects' prompts form a prefix."""
-    table = [{"text": t, "obj_id": -1, "rank": -1, "is_colour": False} for t in GENERIC_PROMPTS]
-    for i, (_, phrases) in enumerate(memory):
-        for rank, text in enumerate(phrases):
-            table.append({"text": text, "obj_id": i + 1, "rank": rank, "is_colour": text.endswith(" object") and len(text.split()) == 2})
-    return table
+    from clon.export.pack import prompt_rows
+
+    return prompt_rows(GENERIC_PROMPTS, [(i + 1, phrases) for i, (_, phrases) in enumerate(memory)])
 
 
 def _random_rotations(n: int, rng) -> np.ndarray:
@@ -337,14 +335,6 @@ def synthetic_object_arrays(n_objects: int, dim: int, n_patches: int, seed: int 
     }
 
 
-def _external_data(graph: Path) -> list[Path]:
-    import onnx
-
-    model = onnx.load(str(graph), load_external_data=False)
-    locs = {e.value for t in model.graph.initializer for e in t.external_data if e.key == "location"}
-    return [graph.parent / loc for loc in sorted(locs)]
-
-
 def _prompt_features(graph_text: Path, tokenizer_path: Path, texts: list[str], session_options) -> tuple[np.ndarray, np.ndarray]:
     """Prompt text features through the bundle's own text graph (runtime TextEncoder when present)."""
     from clon.runtime.sessions import make_session
@@ -358,8 +348,7 @@ def write_bench_bundle(out_path: Path, graphs: dict[str, Path], tokenizer_path: 
                        preprocessing: dict, precision: str, seed: int = 0, session_options=None) -> Path:
     """A bundle for ``n_objects`` synthetic objects over exported graphs (same manifest/arrays contract
     as ``pack_bundle``; template descriptors are random, see :func:`synthetic_object_arrays`)."""
-    from clon import __version__
-    from clon.artifacts.bundle import write_bundle
+    from clon.export.pack import write_packed
     from clon.runtime import cues
 
     memory = synthetic_memory(n_objects)
@@ -370,38 +359,14 @@ def write_bench_bundle(out_path: Path, graphs: dict[str, Path], tokenizer_path: 
     features, mask = _prompt_features(graphs["sam3_text"], tokenizer_path, [p["text"] for p in prompts], session_options)
     arrays["prompt_features"] = np.asarray(features, np.float32)
     arrays["prompt_mask"] = np.asarray(mask, np.int64)
-    s_dis = cues.s_dis(arrays["template_cls"].mean(axis=1))
-    g_dis = cues.g_dis(arrays["bbox_size_mm"])
     e_app = 0.1  # below tau_app: all three cues carry weight, so every scoring kernel is timed
-    weights = cues.cue_weights(s_dis, e_app, g_dis)
-    files, graph_meta = {}, {}
-    for name, path in graphs.items():
-        if name == "sam3_text":
-            continue  # prompts are precomputed above; the runtime needs the text graph only for new phrases
-        path = Path(path)
-        files[f"models/{path.name}"] = path
-        extra = []
-        for data in _external_data(path):
-            files[f"models/{data.name}"] = data
-            extra.append(f"models/{data.name}")
-        graph_meta[name] = {"member": f"models/{path.name}", "external_data": extra}
-    files["tokenizer/tokenizer.json"] = Path(tokenizer_path)
-    manifest = {
-        "clon_version": __version__,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "random_weights": any(bool(v.get("random_weights")) for v in model_info.values()),
-        "models": model_info,
-        "precision": precision,
-        "graphs": graph_meta,
-        "preprocessing": preprocessing,
-        "objects": [{"obj_id": i + 1, "name": name, "index": i} for i, (name, _) in enumerate(memory)],
-        "prompts": prompts,
-        "cues": {"s_dis": s_dis, "e_app": e_app, "g_dis": g_dis, **dataclasses.asdict(weights),
-                 "lambda_sem": cues.LAMBDA_SEM, "tau_app": cues.TAU_APP},
-        "parity": {},
-        "benchmark": {"synthetic_templates": True, "note": RANDOM_NOTE},
-    }
-    return write_bundle(out_path, manifest, files, arrays)
+    objects = [{"obj_id": i + 1, "name": name, "index": i} for i, (name, _) in enumerate(memory)]
+    # prompts are precomputed above; the runtime needs the text graph only for new phrases
+    runtime_graphs = {k: v for k, v in graphs.items() if k != "sam3_text"}
+    return write_packed(out_path, runtime_graphs, tokenizer_path, arrays, objects, prompts,
+                        s_dis=cues.s_dis(arrays["template_cls"].mean(axis=1)), e_app=e_app,
+                        g_dis=cues.g_dis(arrays["bbox_size_mm"]), model_info=model_info, preprocessing=preprocessing,
+                        precision=precision, extra_manifest={"benchmark": {"synthetic_templates": True, "note": RANDOM_NOTE}})
 
 
 def subset_bundle(bundle, n_objects: int):

@@ -34,13 +34,18 @@ def is_colour_phrase(phrase: str) -> bool:
     return len(words) == 2 and words[1] == "object"
 
 
-def prompt_table(object_set: ObjectSetMemory) -> list[dict]:
-    """Q = T_gen U (union of L_c), in a fixed order: generic prompts first, then each object's memory."""
-    table = [{"text": t, "obj_id": GENERIC_OBJECT_ID, "rank": -1, "is_colour": False} for t in object_set.generic_prompts]
-    for obj in object_set.objects:
-        for rank, phrase in enumerate(obj.memory.phrases):
-            table.append({"text": phrase, "obj_id": int(obj.info.obj_id), "rank": rank, "is_colour": is_colour_phrase(phrase)})
+def prompt_rows(generic_prompts, memories) -> list[dict]:
+    """Q = T_gen U (union of L_c), in a fixed order: generic prompts first, then each object's memory
+    (``memories``: (obj_id, phrases) pairs)."""
+    table = [{"text": t, "obj_id": GENERIC_OBJECT_ID, "rank": -1, "is_colour": False} for t in generic_prompts]
+    for obj_id, phrases in memories:
+        for rank, phrase in enumerate(phrases):
+            table.append({"text": phrase, "obj_id": int(obj_id), "rank": rank, "is_colour": is_colour_phrase(phrase)})
     return table
+
+
+def prompt_table(object_set: ObjectSetMemory) -> list[dict]:
+    return prompt_rows(object_set.generic_prompts, [(o.info.obj_id, o.memory.phrases) for o in object_set.objects])
 
 
 def _resample_points(points: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -133,7 +138,6 @@ def pack_bundle(
     arrays.update(template_descriptors(osm, extractor, patch_dtype))
     prototypes = arrays["template_cls"].mean(axis=1)  # g'_c = mean of the N_T class tokens
     s_dis = cues.s_dis(prototypes)
-    weights = cues.cue_weights(s_dis, osm.e_app, osm.g_dis)
 
     if sam3:
         from clon.runtime.text import TextEncoder
@@ -143,9 +147,22 @@ def pack_bundle(
         arrays["prompt_features"] = features.astype(np.float32)
         arrays["prompt_mask"] = mask.astype(np.int64)
 
+    objects = [{"obj_id": int(o.info.obj_id), "name": o.info.name, "index": i, "e_app": float(o.e_app),
+                "memory_source": o.memory.source} for i, o in enumerate(osm.objects)]
+    return write_packed(
+        out_path, graphs, tokenizer, arrays, objects, prompts, s_dis=s_dis, e_app=osm.e_app, g_dis=osm.g_dis,
+        model_info=model_info, preprocessing=preprocessing, precision=precision, parity=parity,
+        extra_manifest={"object_set": {"metadata": osm.metadata, "clon_version": osm.clon_version, "schema": osm.schema}},
+    )
+
+
+def graph_members(graphs: dict[str, Path]) -> tuple[dict[str, Path], dict[str, dict]]:
+    """Bundle members of the graph files (each .onnx with its external-data files beside it) and the
+    manifest's ``graphs`` block."""
     files: dict[str, Path] = {}
     graph_meta: dict[str, dict] = {}
     for name, path in graphs.items():
+        path = Path(path)
         if not path.is_file():
             raise PackError(f"graph {name!r}: file {path} does not exist")
         member = f"models/{path.name}"
@@ -157,32 +174,37 @@ def pack_bundle(
             files[f"models/{data.name}"] = data
             extra.append(f"models/{data.name}")
         graph_meta[name] = {"member": member, "external_data": extra}
+    return files, graph_meta
+
+
+def write_packed(out_path, graphs: dict[str, Path], tokenizer: Path | None, arrays: dict[str, np.ndarray],
+                 objects: list[dict], prompts: list[dict], *, s_dis: float, e_app: float, g_dis: float,
+                 model_info: dict, preprocessing: dict | None, precision: str, parity: dict | None = None,
+                 extra_manifest: dict | None = None) -> Path:
+    """Fix the cue weights from (s_dis, e_app, g_dis) and write the manifest, graphs and arrays as one bundle."""
+    weights = cues.cue_weights(s_dis, e_app, g_dis)
+    files, graph_meta = graph_members(graphs)
     if tokenizer is not None:
         files["tokenizer/tokenizer.json"] = Path(tokenizer)
-
-    random_weights = any(bool(v.get("random_weights")) for v in model_info.values())
     manifest = {
         "clon_version": __version__,
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "random_weights": random_weights,
+        "random_weights": any(bool(v.get("random_weights")) for v in model_info.values()),
         "models": model_info,
         "precision": precision,
         "graphs": graph_meta,
         "preprocessing": preprocessing or {},
-        "object_set": {"metadata": osm.metadata, "clon_version": osm.clon_version, "schema": osm.schema},
-        "objects": [
-            {"obj_id": int(o.info.obj_id), "name": o.info.name, "index": i, "e_app": float(o.e_app), "memory_source": o.memory.source}
-            for i, o in enumerate(osm.objects)
-        ],
+        "objects": objects,
         "prompts": prompts,
         "cues": {
             "s_dis": float(s_dis),
-            "e_app": float(osm.e_app),
-            "g_dis": float(osm.g_dis),
+            "e_app": float(e_app),
+            "g_dis": float(g_dis),
             **{k: float(v) for k, v in asdict(weights).items()},
             "lambda_sem": cues.LAMBDA_SEM,
             "tau_app": cues.TAU_APP,
         },
         "parity": parity or {},
+        **(extra_manifest or {}),
     }
     return write_bundle(out_path, manifest, files, arrays)
