@@ -69,8 +69,26 @@ def _mha_translation():
     return {torch.ops.clon.fused_attention.default: translate}
 
 
+def _gelu_translation():
+    """``aten.gelu`` (exact) as x * (1 + erf(x / sqrt 2)) * 0.5, in that order: the pattern onnxruntime's
+    GeluFusion turns into one Gelu kernel (``core/optimizer/gelu_fusion.cc``, its pattern 2). The
+    exporter's own order, 0.5 * (1 + erf) first, is not fused and costs 5 passes over the MLP's widest
+    tensor (ViT at full size: 1.3 s of the encoder's 27 s). Plain ONNX ops either way."""
+    from onnxscript import opset18 as op
+
+    def translate(x, approximate: str = "none"):
+        if approximate == "tanh":  # x * (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3))) * 0.5
+            inner = op.Mul(op.CastLike(0.7978845608028654, x), op.Add(x, op.Mul(op.CastLike(0.044715, x), op.Mul(x, op.Mul(x, x)))))
+            return op.Mul(op.Mul(x, op.Add(op.Tanh(inner), op.CastLike(1.0, x))), op.CastLike(0.5, x))
+        erf = op.Erf(op.Div(x, op.CastLike(1.4142135623730951, x)))
+        return op.Mul(op.Mul(x, op.Add(erf, op.CastLike(1.0, x))), op.CastLike(0.5, x))
+
+    return {torch.ops.aten.gelu.default: translate}
+
+
 def translation_table() -> dict:
-    return _mha_translation() if _export_mode["mode"] == "fused" else {}
+    """The dynamo exporter's custom translations while a graph is exported."""
+    return {**_gelu_translation(), **(_mha_translation() if _export_mode["mode"] == "fused" else {})}
 
 
 @contextmanager
@@ -103,6 +121,17 @@ def chunked_softmax_attention(q, k, v, scaling: float, bias=None, chunk: int | N
             w = w + (bias[:, :, s : s + step] if bias.shape[-2] == lq and lq > 1 else bias)
         outs.append(torch.matmul(torch.softmax(w, dim=-1), v))
     return outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
+
+
+def attend_tokens(q, k, v, scaling: float) -> torch.Tensor:
+    """Attention of token-major [B, L, heads, d] tensors (no bias) -> [B, Lq, heads * d]: straight into
+    ``MultiHeadAttention`` when fused, no transposes."""
+    b, lq, h, d = q.shape
+    if _export_mode["mode"] == "fused":
+        return fused_attention(q.reshape(b, lq, h * d), k.reshape(b, k.shape[1], h * d), v.reshape(b, v.shape[1], h * d),
+                               h, float(scaling))
+    out = attend(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), scaling)
+    return out.transpose(1, 2).reshape(b, lq, h * d)
 
 
 def attend(q, k, v, scaling: float, bias=None) -> torch.Tensor:

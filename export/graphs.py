@@ -22,7 +22,7 @@ ALL_GRAPHS = SAM3_GRAPHS + ("dinov3",)
 @dataclass
 class ExportedGraphs:
     graphs: dict[str, Path]  # name -> .onnx at ``precision`` (external data beside it)
-    tokenizer: Path
+    tokenizer: Path | None  # None for the descriptor graph alone
     precision: str = "fp32"
     fp32_graphs: dict[str, Path] = field(default_factory=dict)  # as exported, before conversion
     export_seconds: dict[str, float] = field(default_factory=dict)
@@ -42,34 +42,56 @@ def _quiet_exporter() -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
+def _progress(seconds: dict, verbose: bool):
+    def progress(name, secs):
+        seconds[name] = secs
+        if verbose:
+            print(f"[clon export]   {name}: exported in {secs:.1f} s", file=sys.stderr, flush=True)
+    return progress
+
+
+def _at_precision(fp32: dict[str, Path], out_dir: Path, precision: str, seconds: dict) -> dict[str, Path]:
+    if precision == "fp32":
+        return dict(fp32)
+    graphs = {}
+    for name, path in fp32.items():
+        t0 = time.perf_counter()
+        graphs[name] = convert_graph(path, out_dir / precision / "models" / path.name, precision)
+        seconds[f"{name}:{precision}"] = time.perf_counter() - t0
+    return graphs
+
+
+def export_descriptor_graph(dinov3, out_dir: str | Path, precision: str = "fp32", verbose: bool = True) -> ExportedGraphs:
+    """The ``dinov3`` slot's graph (any backbone of the descriptor seam) at ``precision``; no tokenizer."""
+    check_precision(precision)
+    _quiet_exporter()
+    out_dir, seconds = Path(out_dir), {}
+    fp32 = {"dinov3": export_dinov3(dinov3, out_dir / "fp32", progress=_progress(seconds, verbose))}
+    return ExportedGraphs(graphs=_at_precision(fp32, out_dir, precision, seconds), tokenizer=None, precision=precision,
+                          fp32_graphs=fp32, export_seconds=seconds)
+
+
+def export_sam3_graphs(sam3, out_dir: str | Path, precision: str = "fp32", attention: str = DEFAULT_ATTENTION,
+                       attn_chunk: int | None = DEFAULT_ATTN_CHUNK, verbose: bool = True) -> ExportedGraphs:
+    """The four SAM 3 graphs and the tokenizer at ``precision`` (``sam3``: a ``LoadedSam3``)."""
+    check_precision(precision)
+    _quiet_exporter()
+    out_dir, seconds = Path(out_dir), {}
+    fp32 = export_sam3(_model(sam3), out_dir / "fp32", attention=attention, attn_chunk=attn_chunk,
+                       progress=_progress(seconds, verbose))
+    return ExportedGraphs(graphs=_at_precision(fp32, out_dir, precision, seconds), tokenizer=save_tokenizer(sam3.tokenizer, out_dir),
+                          precision=precision, fp32_graphs=fp32, export_seconds=seconds)
+
+
 def export_all(sam3, dinov3, out_dir: str | Path, precision: str = "fp32",
                attention: str = DEFAULT_ATTENTION, attn_chunk: int | None = DEFAULT_ATTN_CHUNK,
                verbose: bool = True) -> ExportedGraphs:
     """Export SAM 3 (4 graphs), DINOv3 and the tokenizer into ``out_dir``; convert to ``precision``.
 
-    ``sam3``/``dinov3`` are the loaders' ``LoadedSam3``/``LoadedDinov3`` (or bare transformers models,
-    in which case ``sam3`` needs a ``tokenizer`` passed via ``LoadedSam3``).
+    ``sam3``/``dinov3`` are the loaders' ``LoadedSam3``/``LoadedDinov3``. ``clon export`` calls the two
+    halves separately, one model in memory at a time (``export/pipeline.py``).
     """
-    check_precision(precision)
-    _quiet_exporter()
-    out_dir = Path(out_dir)
-    seconds: dict[str, float] = {}
-
-    def progress(name, secs):
-        seconds[name] = secs
-        if verbose:
-            print(f"[clon export]   {name}: exported in {secs:.1f} s", file=sys.stderr, flush=True)
-
-    fp32 = export_sam3(_model(sam3), out_dir / "fp32", attention=attention, attn_chunk=attn_chunk, progress=progress)
-    fp32["dinov3"] = export_dinov3(dinov3, out_dir / "fp32", progress=progress)  # any backbone of the seam
-    tokenizer = save_tokenizer(sam3.tokenizer, out_dir)
-    if precision == "fp32":
-        graphs = dict(fp32)
-    else:
-        graphs = {}
-        for name, path in fp32.items():
-            t0 = time.perf_counter()
-            graphs[name] = convert_graph(path, out_dir / precision / "models" / path.name, precision)
-            seconds[f"{name}:{precision}"] = time.perf_counter() - t0
-    return ExportedGraphs(graphs=graphs, tokenizer=tokenizer, precision=precision, fp32_graphs=fp32,
-                          export_seconds=seconds)
+    a = export_sam3_graphs(sam3, out_dir, precision, attention, attn_chunk, verbose)
+    b = export_descriptor_graph(dinov3, out_dir, precision, verbose)
+    return ExportedGraphs(graphs={**a.graphs, **b.graphs}, tokenizer=a.tokenizer, precision=precision,
+                          fp32_graphs={**a.fp32_graphs, **b.fp32_graphs}, export_seconds={**a.export_seconds, **b.export_seconds})

@@ -149,12 +149,14 @@ def pack_bundle(
 
     extractor = DescriptorExtractor(make_session(graphs["dinov3"], options))
     arrays.update(template_descriptors(osm, extractor, patch_dtype))
+    del extractor  # one graph's session in memory at a time
     gate = None
     if reference_descriptor is not None:
         from clon.export.quantize import precision_gate
 
         ref = DescriptorExtractor(make_session(Path(reference_descriptor), options))
         gate = precision_gate(template_descriptors(osm, ref, "float32"), arrays, precision, min_cosine)
+        del ref
     prototypes = arrays["template_cls"].mean(axis=1)  # g'_c = mean of the N_T class tokens
     s_dis = cues.s_dis(prototypes)
 

@@ -8,6 +8,7 @@ relative to the output's range (max - min of the reference); export fails above 
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,26 @@ PARITY_PHRASES = (
     "blue plastic cup",
     " ".join(["long"] * 40),  # longer than 32 tokens: exercises truncation
 )
+
+
+PARITY_CHUNK = 2  # prompts per reference forward and per graph call (memory; the prompts are independent)
+
+
+@contextmanager
+def default_attention(model):
+    """The reference forward with transformers' default attention (sdpa) instead of the eager attention
+    the model is exported with: eager materialises [heads, 5184, 5184] scores per prompt at full size
+    (17.7 GB peak for a full-size export, measured). The export wrappers replace attention anyway."""
+    from transformers.utils import logging as hf_logging
+
+    saved, level = model.config._attn_implementation, hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()  # SAM 3's unused geometry-encoder sub-config warns on every switch
+    try:
+        model.set_attn_implementation("sdpa")
+        yield
+    finally:
+        model.set_attn_implementation(saved)
+        hf_logging.set_verbosity(level)
 
 
 class ParityError(ClonError):
@@ -89,11 +110,17 @@ def sam3_parity(sam3, graphs: dict[str, Path], tokenizer, phrases=PARITY_PHRASES
         report.setdefault(graph, {})[name] = max_abs_err(ref, got)
         ranges.setdefault(graph, {})[name] = output_range(ref)
 
-    with torch.no_grad():
+    chunks = [slice(s, s + PARITY_CHUNK) for s in range(0, p, PARITY_CHUNK)]
+
+    def cat(parts):
+        return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+    with torch.no_grad(), default_attention(model):
         vis_t = [t.numpy() for t in Sam3VisionGraph(model)(torch.from_numpy(pixels))]
         vis_o = _session(graphs["sam3_vision"], session_options).run(None, {"pixel_values": pixels})
         for n, r, g in zip(("fpn_0", "fpn_1", "fpn_2", "pos_2"), vis_t, vis_o):
             add("sam3_vision", n, r, g)
+        del vis_o
 
         text_t = model.text_projection(model.text_encoder(input_ids=torch.from_numpy(ids),
                                                           attention_mask=torch.from_numpy(mask)).last_hidden_state)
@@ -102,24 +129,33 @@ def sam3_parity(sam3, graphs: dict[str, Path], tokenizer, phrases=PARITY_PHRASES
         add("sam3_text", "text_features", text_t, text_o)
 
         # reference: the stock forward on the torch vision features of this image, broadcast over prompts
-        fpn = tuple(torch.from_numpy(v).expand(p, -1, -1, -1) for v in vis_t[:3])
-        vis_embeds = Sam3VisionEncoderOutput(
-            fpn_hidden_states=fpn + (fpn[-1],), fpn_position_encoding=(fpn[0], fpn[1], torch.from_numpy(vis_t[3]).expand(p, -1, -1, -1), fpn[-1])
-        )
-        ref = model(vision_embeds=vis_embeds, input_ids=torch.from_numpy(ids), attention_mask=torch.from_numpy(mask))
+        def stock(c):
+            n = len(range(p)[c])
+            fpn = tuple(torch.from_numpy(v).expand(n, -1, -1, -1) for v in vis_t[:3])
+            vis_embeds = Sam3VisionEncoderOutput(
+                fpn_hidden_states=fpn + (fpn[-1],), fpn_position_encoding=(fpn[0], fpn[1], torch.from_numpy(vis_t[3]).expand(n, -1, -1, -1), fpn[-1])
+            )
+            out = model(vision_embeds=vis_embeds, input_ids=torch.from_numpy(ids[c]), attention_mask=torch.from_numpy(mask[c]))
+            return [t.numpy() for t in (out.pred_boxes, out.pred_logits, out.presence_logits, out.pred_masks)]
+
+        ref = [cat(parts) for parts in zip(*(stock(c) for c in chunks))]
         dec_in = {"fpn_2": vis_t[2], "pos_2": vis_t[3], "text_features": text_t, "text_mask": mask}
-        boxes, logits, presence, queries, memory = _session(graphs["sam3_decoder"], session_options).run(None, dec_in)
-        add("sam3_decoder", "pred_boxes", ref.pred_boxes.numpy(), boxes)
-        add("sam3_decoder", "pred_logits", ref.pred_logits.numpy(), logits)
-        add("sam3_decoder", "presence_logits", ref.presence_logits.numpy(), presence)
+        decoder = _session(graphs["sam3_decoder"], session_options)
+        dec_o = [cat(parts) for parts in zip(*(decoder.run(None, {**dec_in, "text_features": text_t[c], "text_mask": mask[c]})
+                                                for c in chunks))]
+        del decoder
+        for name, r, g in zip(("pred_boxes", "pred_logits", "presence_logits"), ref[:3], dec_o[:3]):
+            add("sam3_decoder", name, r, g)
         q_t, mem_t = Sam3DecoderGraph(model)(*(torch.from_numpy(dec_in[k]) for k in dec_in))[3:]
-        add("sam3_decoder", "queries", q_t.numpy(), queries)
-        add("sam3_decoder", "memory", mem_t.numpy(), memory)
+        add("sam3_decoder", "queries", q_t.numpy(), dec_o[3])
+        add("sam3_decoder", "memory", mem_t.numpy(), dec_o[4])
+        del dec_o
 
         mask_in = {"fpn_0": vis_t[0], "fpn_1": vis_t[1], "memory": mem_t.numpy(), "text_features": text_t,
                    "text_mask": mask, "queries": q_t.numpy()}
-        (masks,) = _session(graphs["sam3_mask"], session_options).run(None, mask_in)
-        add("sam3_mask", "pred_masks", ref.pred_masks.numpy(), masks)
+        head = _session(graphs["sam3_mask"], session_options)
+        masks = cat([head.run(None, {k: (v if k.startswith("fpn") else v[c]) for k, v in mask_in.items()})[0] for c in chunks])
+        add("sam3_mask", "pred_masks", ref[3], masks)
     return report, ranges
 
 

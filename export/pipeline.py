@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import sys
 import tempfile
 import time
@@ -46,11 +47,16 @@ def _step(msg: str) -> float:
 
 
 def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: ExportOptions) -> Path:
+    """One model in memory at a time: the descriptor is loaded, exported, checked and released before
+    SAM 3 is loaded; each graph's parity session is released before the next (full size: 17.7 GB ->
+    see benchmarks/results/cpu_full/export_rss.json)."""
     from clon.export.descriptors import get_descriptor
+    from clon.export.dinov3_onnx import dinov3_preprocessing
     from clon.export.models import get_sam3
-    from clon.export.graphs import export_all, preprocessing_metadata
+    from clon.export.graphs import export_descriptor_graph, export_sam3_graphs
     from clon.export.pack import pack_bundle
     from clon.export.parity import run_parity
+    from clon.export.sam3_onnx import sam3_preprocessing
 
     t0 = _step(f"reading object set {object_set_dir}")
     object_set = load_object_set(object_set_dir)  # fail fast on a bad set or work folder, before loading models
@@ -60,36 +66,47 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
         what = "DINOv3" if opts.descriptor == "dinov3" else f"SAM 3 (descriptor: {opts.descriptor})"
         _step(f"building {opts.random} random-weight SAM 3{' and DINOv3' if opts.descriptor == 'dinov3' else ''} "
               f"({RANDOM_WARNING if opts.descriptor == 'dinov3' else what})")
-    dinov3 = get_descriptor(opts.descriptor, opts.dinov3, opts.random, opts.seed)  # fail before the big SAM 3
-    _step(f"descriptor: {dinov3.info['name']} from {dinov3.info['source']}"
-          f"{' (RANDOM weights)' if dinov3.info['random_weights'] else ' (real weights)'}")
-    sam3 = get_sam3(opts.sam3, opts.random, opts.seed)
+    check = opts.parity_tolerance is not None
+    parity: dict = {}
     with tempfile.TemporaryDirectory(prefix="clon-export-", dir=opts.workdir) as tmp:
         graph_dir = Path(opts.workdir) / "graphs" if opts.workdir else Path(tmp)
-        t = _step(f"exporting ONNX graphs ({opts.precision}) to {graph_dir}")
-        exported = export_all(sam3, dinov3, graph_dir, precision=opts.precision, attention=opts.attention,
-                              attn_chunk=opts.attn_chunk)
+        dinov3 = get_descriptor(opts.descriptor, opts.dinov3, opts.random, opts.seed)  # the smaller model first: fail early
+        _step(f"descriptor: {dinov3.info['name']} from {dinov3.info['source']}"
+              f"{' (RANDOM weights)' if dinov3.info['random_weights'] else ' (real weights)'}")
+        _step(f"exporting the descriptor graph ({opts.precision}) to {graph_dir}")
+        described = export_descriptor_graph(dinov3, graph_dir, precision=opts.precision)
+        if check:
+            _step("parity of the descriptor graph: onnxruntime vs torch on the same inputs")
+            parity.update(run_parity(None, dinov3, described, tolerance=opts.parity_tolerance, precision=opts.precision))
+        descriptor_info, descriptor_prep = dinov3.info, dinov3_preprocessing(dinov3)
+        dinov3.graph = None  # the torch module holds the model: freed here, before SAM 3 is loaded
+        gc.collect()
+
+        sam3 = get_sam3(opts.sam3, opts.random, opts.seed)
+        t = _step(f"exporting the SAM 3 graphs ({opts.precision}) to {graph_dir}")
+        exported = export_sam3_graphs(sam3, graph_dir, precision=opts.precision, attention=opts.attention,
+                                      attn_chunk=opts.attn_chunk)
         _step(f"exported {', '.join(exported.graphs)} in {time.perf_counter() - t:.1f} s")
-        parity = {}
-        if opts.parity_tolerance is not None:
-            t = _step("parity: onnxruntime vs transformers on the same inputs")
-            parity = run_parity(sam3, dinov3, exported, tolerance=opts.parity_tolerance, precision=opts.precision)
+        if check:
+            t = _step("parity of the SAM 3 graphs: onnxruntime vs transformers on the same inputs")
+            parity.update(run_parity(sam3, None, exported, tolerance=opts.parity_tolerance, precision=opts.precision))
             worst = max((e for g in parity.values() for e in g.values()), default=0.0)
             _step(f"parity ok (max abs err {worst:.2e}) in {time.perf_counter() - t:.1f} s")
-        preprocessing = preprocessing_metadata(sam3, dinov3)
-        del sam3.model  # free torch memory before precomputation
-        dinov3.graph = None
+        sam3_info, sam3_prep = sam3.info, sam3_preprocessing(sam3.model)
+        sam3.model = None
+        gc.collect()
+
         t = _step("precomputing prompt embeddings, template descriptors, cue weights; writing bundle")
         path = pack_bundle(
             object_set,
-            exported.graphs,
+            {**exported.graphs, **described.graphs},
             out_path,
-            model_info={"sam3": sam3.info, "descriptor": dinov3.info},
+            model_info={"sam3": sam3_info, "descriptor": descriptor_info},
             tokenizer=exported.tokenizer,
-            preprocessing=preprocessing,
+            preprocessing={"sam3": sam3_prep, "dinov3": descriptor_prep},
             precision=opts.precision,
             parity=parity,
-            reference_descriptor=exported.fp32_graphs.get("dinov3") if opts.precision != "fp32" else None,
+            reference_descriptor=described.fp32_graphs["dinov3"] if opts.precision != "fp32" else None,
             min_cosine=opts.min_cosine,
         )
         _step(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s total")

@@ -27,7 +27,7 @@ from clon.errors import ClonError
 
 from clon.artifacts.manifest import GRAPH_SIGNATURES, SAM3_MEAN, SAM3_STD, TEXT_LEN
 
-from .attention import DEFAULT_ATTENTION, attend, exporting, translation_table
+from .attention import DEFAULT_ATTENTION, attend, attend_tokens, exporting, translation_table
 
 OPSET = 18
 EXTERNAL_DATA_BYTES = 1 << 30  # params above ~1 GB go to a .data file (the protobuf limit is 2 GB)
@@ -62,34 +62,44 @@ def lean_attention(attn, query, key, value, bias=None) -> torch.Tensor:
     return attn.o_proj(out.transpose(1, 2).reshape(b, lq, h * d))
 
 
-EXPORT_ATTENTION = "clon_export"
+def vit_attention_forward(self, hidden_states, position_embeddings, **kwargs):
+    """``Sam3ViTRoPEAttention.forward`` with q/k/v kept token-major, [B, L, heads, d].
+
+    The stock forward transposes q/k/v to [B, heads, L, d] for the rotary embedding and the fused
+    attention transposes them back, 5 full-tensor copies per layer; here the rotary cos/sin broadcast
+    over the heads and the tokens go to :func:`attend_tokens` as they are (8-layer profile: the rotary
+    part 73 -> 44 ms per layer). Same arithmetic as the stock forward (parity is checked against it).
+    """
+    from transformers.models.sam3.modeling_sam3 import rotate_pairwise
+
+    b, height, width, _ = hidden_states.shape
+    length, h, d = height * width, self.num_attention_heads, self.head_dim
+    cos, sin = (t.reshape(-1, length, 1, d) for t in position_embeddings)  # [1, L, d] -> [1, L, 1, d]
+
+    def project(linear):
+        return linear(hidden_states).view(b, length, h, d)
+
+    q, k = (t * cos + rotate_pairwise(t) * sin for t in (project(self.q_proj), project(self.k_proj)))
+    out = attend_tokens(q, k, project(self.v_proj), self.scaling)
+    return self.o_proj(out.reshape(b, height, width, h * d)), None
 
 
 @contextmanager
 def vision_attention(sam3):
-    """The ViT backbone's attention through :func:`attend` while its graph is exported (its global layers
-    attend over all g^2 = 5184 tokens at full size: [16, 5184, 5184] scores, 1.7 GB per layer, unfused).
+    """The ViT backbone's attention as :func:`vit_attention_forward` while its graph is exported (its
+    global layers attend over all g^2 = 5184 tokens at full size: [16, 5184, 5184] scores, 1.7 GB per
+    layer, unfused). Set on the backbone's attention modules only, and only while exporting, so parity
+    compares against the stock model."""
+    import types
 
-    Registered as a transformers attention implementation and switched on only for the backbone's
-    attention modules, and only while exporting, so parity compares against the stock model.
-    """
-    from transformers import AttentionInterface
-
-    def attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, **kwargs):
-        scale = scaling if scaling is not None else query.size(-1) ** -0.5
-        return attend(query, key, value, scale, attention_mask).transpose(1, 2).contiguous(), None
-
-    AttentionInterface.register(EXPORT_ATTENTION, attention)
-    configs = {id(m.config): m.config for m in sam3.vision_encoder.modules()
-               if type(m).__name__ == "Sam3ViTRoPEAttention"}.values()
-    saved = [(c, c._attn_implementation) for c in configs]
+    modules = [m for m in sam3.vision_encoder.modules() if type(m).__name__ == "Sam3ViTRoPEAttention"]
+    for m in modules:
+        m.forward = types.MethodType(vit_attention_forward, m)
     try:
-        for c, _ in saved:
-            c._attn_implementation = EXPORT_ATTENTION
         yield
     finally:
-        for c, impl in saved:
-            c._attn_implementation = impl
+        for m in modules:
+            del m.forward  # back to the class's forward
 
 
 # ------------------------------------------------------------------------------------- wrappers

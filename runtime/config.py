@@ -16,7 +16,7 @@ from clon.errors import ClonError
 TAU_IOU = 0.5  # mask-IoU NMS over pooled proposals (runtime/nms.py)
 TAU_MATCH = 0.2  # SAM-6D's confidence threshold (the paper gives no tau_match value)
 TOP_K_SEM = 5  # SAM-6D / CNOS "avg_5" aggregation
-DEFAULT_CHUNK = 2  # prompts per decoder call; 1-4 on CPU (memory grows ~1.2 GB per prompt at full size)
+DEFAULT_CHUNK = 2  # prompts per decoder call (full size, fp32: +0.24 GB and 1.95 s per prompt at 1, +0.41 GB and 1.78 s at 2, +0.69 GB and 1.75 s at 4)
 # what runs the graphs (runtime/sessions.py) and, for OpenVINO, in which precision (runtime/openvino_engine.py)
 ENGINES = ("onnxruntime", "openvino")
 COMPUTE_CHOICES = ("auto", "fp32", "bf16")  # auto: bf16 where the CPU has bf16 matrix units, else fp32

@@ -26,7 +26,7 @@ from clon.runtime.descriptors import DescriptorExtractor, mask_boxes
 from clon.runtime.detections import TIMING_KEYS, Detections
 from clon.runtime.config import PROMPT_SETS, ConfigError, DetectorConfig  # noqa: F401 (DetectorConfig, ConfigError: public here too)
 from clon.runtime.io import InputError, check_depth, check_K, check_rgb
-from clon.runtime.nms import mask_nms
+from clon.runtime.nms import mask_boxes_areas, mask_nms
 from clon.runtime.proposals import Proposals
 
 def select_prompts(prompts: Sequence[PromptEntry], prompt_set: str) -> np.ndarray:
@@ -117,8 +117,8 @@ class TemplateBank:
         arrays = bundle.arrays  # shapes checked against the manifest by the bundle reader
         objects = bundle.manifest.objects
         c = len(objects)
-        patches = arrays["template_patches"]
-        norm = np.empty_like(patches)
+        patches = arrays["template_patches"]  # the largest array (30 objects: 0.5 GB in f16)
+        norm = patches if patches.flags.writeable else np.empty_like(patches)  # in place: idempotent, no 2nd copy
         for k in range(c):  # per object keeps the f32 temporary small
             norm[k] = scoring.l2_normalise(patches[k]).astype(patches.dtype)
         return cls(
@@ -274,14 +274,10 @@ class Detector:
         counts = {"prompts": int(len(self.prompt_ids)) if self.proposer is not None else 0, "proposals": len(props)}
 
         t0 = time.perf_counter()
-        masks = np.asarray(props.masks, dtype=bool)
-        areas = masks.sum(axis=(1, 2)) if masks.ndim == 3 else np.zeros(0, np.int64)
-        big = np.flatnonzero(areas >= cfg.min_mask_area)
-        props = props.select(big)
-        masks = masks[big]
-        keep = mask_nms(masks, props.scores, cfg.tau_iou)
-        props = props.select(keep)
-        masks = masks[keep]
+        _, areas = mask_boxes_areas(props.masks)
+        props = props.select(np.flatnonzero(areas >= cfg.min_mask_area))
+        props = props.select(mask_nms(props.masks, props.scores, cfg.tau_iou))
+        masks = props.masks.unpack()  # bool only for the survivors
         timings["nms"] = time.perf_counter() - t0
         counts["proposals_nms"] = len(props)
 

@@ -4,8 +4,9 @@ Proposals of all prompts are pooled and consolidated with greedy NMS on *mask* I
 scoring mask survives, every lower one overlapping it with IoU > tau_iou is dropped. Box IoU would
 merge an object with its neighbour in clutter; mask IoU does not.
 
-``mask_nms`` is the numba kernel used at run time: masks are read as 64-bit words (8 pixels each),
-tight boxes and areas come from one pass that skips empty words, and a pair is compared only inside
+``mask_nms`` is the numba kernel used at run time: masks are bit-packed (runtime/masks.py) and read as
+64-bit words (64 pixels each, popcount), tight boxes and areas come from one pass that skips empty
+words, and a pair is compared only inside
 the overlap of the two boxes, so the cost follows the overlapping area, not N^2 H W.
 ``mask_nms_reference`` is the plain numpy definition (full IoU matrix); tests assert both return the
 same keep list.
@@ -20,21 +21,26 @@ import numba
 import numpy as np
 
 from clon.runtime.config import TAU_IOU
+from clon.runtime.masks import PackedMasks
 
 # (SAM 3 masks of one object from different phrases overlap at IoU ~0.8-0.95) and keeps touching
 # neighbours apart (their mask IoU is ~0).
 
 
-def _check(masks: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    masks = np.asarray(masks)
+def _check_scores(scores, n: int) -> np.ndarray:
     scores = np.asarray(scores, dtype=np.float64)
-    if masks.ndim != 3:
-        raise ValueError(f"mask NMS: masks must be [N,H,W], got shape {masks.shape}")
-    if scores.shape != (masks.shape[0],):
-        raise ValueError(f"mask NMS: scores must be [N] = [{masks.shape[0]}], got shape {scores.shape}")
+    if scores.shape != (n,):
+        raise ValueError(f"mask NMS: scores must be [N] = [{n}], got shape {scores.shape}")
     if not np.all(np.isfinite(scores)):
         raise ValueError("mask NMS: scores contain NaN or inf")
-    return masks.astype(bool, copy=False), scores
+    return scores
+
+
+def _check(masks: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    masks = np.asarray(masks)
+    if masks.ndim != 3:
+        raise ValueError(f"mask NMS: masks must be [N,H,W], got shape {masks.shape}")
+    return masks.astype(bool, copy=False), _check_scores(scores, masks.shape[0])
 
 
 def score_order(scores: np.ndarray) -> np.ndarray:
@@ -70,41 +76,49 @@ def mask_nms_reference(masks: np.ndarray, scores: np.ndarray, tau_iou: float = T
     return np.asarray(keep, dtype=np.int64)
 
 
-_BYTE_SUM = np.uint64(0x0101010101010101)  # (v * _BYTE_SUM) >> 56 = sum of the 8 bytes of v (each 0/1)
+_M1 = np.uint64(0x5555555555555555)
+_M2 = np.uint64(0x3333333333333333)
+_M4 = np.uint64(0x0F0F0F0F0F0F0F0F)
+_H01 = np.uint64(0x0101010101010101)
 
 
 @numba.njit(cache=True, nogil=True)
-def _byte_sum(v):
-    return (v * _BYTE_SUM) >> np.uint64(56)
+def _popcount(v):
+    """Set bits of a uint64 (SWAR; numba has no portable popcount intrinsic)."""
+    v = v - ((v >> np.uint64(1)) & _M1)
+    v = (v & _M2) + ((v >> np.uint64(2)) & _M2)
+    v = (v + (v >> np.uint64(4))) & _M4
+    return (v * _H01) >> np.uint64(56)
 
 
 @numba.njit(cache=True, nogil=True)
 def _boxes_areas_kernel(words):
-    """Tight boxes (y0, x0, y1, x1) and pixel counts from bool masks viewed as uint64 words [N,H,W/8].
-
-    Proposal masks are sparse, so skipping zero words (8 pixels at a time) is what makes this cheap.
-    """
+    """Tight boxes (y0, x0, y1, x1) and pixel counts from packed masks viewed as uint64 words
+    [N,H,ceil(W/64)] (runtime/masks.py). Proposal masks are sparse: zero words (64 px) are skipped."""
     n, h, nw = words.shape
     boxes = np.zeros((n, 4), dtype=np.int64)
     areas = np.zeros(n, dtype=np.int64)
+    one = np.uint64(1)
     for k in range(n):
-        y0, x0, y1, x1, a = h, 8 * nw, -1, -1, 0
+        y0, x0, y1, x1, a = h, 64 * nw, -1, -1, 0
         for y in range(h):
             row_any = False
             for q in range(nw):
                 v = words[k, y, q]
                 if v == 0:
                     continue
-                a += int(_byte_sum(v))
+                a += int(_popcount(v))
                 row_any = True
-                for b in range(8):  # little endian: byte b of word q is pixel 8q + b
-                    if (v >> np.uint64(8 * b)) & np.uint64(0xFF):
-                        x0 = min(x0, 8 * q + b)
-                        break
-                for b in range(7, -1, -1):
-                    if (v >> np.uint64(8 * b)) & np.uint64(0xFF):
-                        x1 = max(x1, 8 * q + b)
-                        break
+                if 64 * q < x0:  # bit b of word q is pixel 64q + b
+                    for b in range(64):
+                        if (v >> np.uint64(b)) & one:
+                            x0 = min(x0, 64 * q + b)
+                            break
+                if 64 * q + 63 > x1:
+                    for b in range(63, -1, -1):
+                        if (v >> np.uint64(b)) & one:
+                            x1 = max(x1, 64 * q + b)
+                            break
             if row_any:
                 y0 = min(y0, y)
                 y1 = y
@@ -144,29 +158,32 @@ def _nms_kernel(words, order, boxes, areas, tau_iou):
             # every pixel set in both masks lies in both boxes, so the word-aligned overlap is exact
             inter = 0
             for y in range(y0, y1 + 1):
-                for q in range(x0 // 8, x1 // 8 + 1):
-                    inter += int(_byte_sum(words[i, y, q] & words[j, y, q]))
+                for q in range(x0 // 64, x1 // 64 + 1):
+                    inter += int(_popcount(words[i, y, q] & words[j, y, q]))
             union = areas[i] + areas[j] - inter
             if union > 0 and inter / union > tau_iou:
                 suppressed[j] = True
     return keep[:n_keep]
 
 
-def _as_words(masks: np.ndarray) -> np.ndarray:
-    """bool [N,H,W] -> uint64 [N,H,ceil(W/8)] view (a zero-padded copy only when W % 8 != 0)."""
-    n, h, w = masks.shape
-    if w % 8:
-        masks = np.pad(masks, ((0, 0), (0, 0), (0, 8 - w % 8)))
-    return np.ascontiguousarray(masks).view(np.uint8).view(np.uint64)
+def mask_boxes_areas(masks) -> tuple[np.ndarray, np.ndarray]:
+    """Tight boxes int64 [N,4] as (y0, x0, y1, x1) (empty mask: y1 = x1 = -1) and areas [N] of bool or
+    packed masks."""
+    words = PackedMasks.pack(masks).words()
+    return _boxes_areas_kernel(words)
 
 
-def mask_nms(masks: np.ndarray, scores: np.ndarray, tau_iou: float = TAU_IOU) -> np.ndarray:
-    """Greedy mask-IoU NMS (numba). Returns kept indices in descending-score order."""
+def mask_nms(masks, scores: np.ndarray, tau_iou: float = TAU_IOU) -> np.ndarray:
+    """Greedy mask-IoU NMS (numba) over bool [N,H,W] or ``PackedMasks``. Returns kept indices in
+    descending-score order."""
     if not 0.0 <= tau_iou <= 1.0:
         raise ValueError(f"mask NMS: tau_iou must be in [0, 1], got {tau_iou}")
-    masks, scores = _check(masks, scores)
+    if not isinstance(masks, PackedMasks):
+        masks, _ = _check(masks, scores)
+    packed = PackedMasks.pack(masks)
+    scores = _check_scores(scores, len(packed))
     if len(scores) == 0:
         return np.zeros(0, dtype=np.int64)
-    words = _as_words(masks)
+    words = packed.words()
     boxes, areas = _boxes_areas_kernel(words)
     return _nms_kernel(words, score_order(scores).astype(np.int64), boxes, areas, float(tau_iou))

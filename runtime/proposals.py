@@ -11,16 +11,23 @@ from clon.artifacts.manifest import GRAPH_SIGNATURES, SAM3_RUNTIME_GRAPHS, TEXT_
 from clon.errors import ClonError
 from clon.runtime.config import DEFAULT_CHUNK
 from clon.runtime.io import check_rgb
+from clon.runtime.masks import PackedMasks
 
 
 @dataclass
 class Proposals:
-    """Class-agnostic candidate regions pooled over prompts (before or after mask NMS)."""
+    """Class-agnostic candidate regions pooled over prompts (before or after mask NMS).
 
-    masks: np.ndarray  # bool [N,H,W] at image resolution
+    ``masks`` may be given as bool [N,H,W]; it is stored bit-packed (runtime/masks.py), since before
+    NMS there can be thousands. ``masks.unpack()`` gives bool masks."""
+
+    masks: PackedMasks  # [N,H,W] at image resolution, 1 bit per pixel
     boxes_xyxy: np.ndarray  # float32 [N,4] pixels
     scores: np.ndarray  # float32 [N] sigmoid(logit) * sigmoid(presence)
     prompt_ids: np.ndarray  # int32 [N] index into the bundle's prompt list (provenance only)
+
+    def __post_init__(self) -> None:
+        self.masks = PackedMasks.pack(self.masks)
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -50,28 +57,30 @@ def query_scores(pred_logits: np.ndarray, presence_logits: np.ndarray) -> np.nda
     return (_sigmoid(pred_logits.astype(np.float32)) * _sigmoid(presence_logits.astype(np.float32))).astype(np.float32)
 
 
-def upsample_masks(mask_logits: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """[K,h,w] logits -> bool [K,H,W]: bilinear (half-pixel centres = align_corners False), then > 0."""
+def upsample_masks(mask_logits: np.ndarray, hw: tuple[int, int]) -> PackedMasks:
+    """[K,h,w] logits -> packed [K,H,W]: bilinear (half-pixel centres = align_corners False), then > 0.
+    One bool mask exists at a time."""
     import cv2
 
     h, w = int(hw[0]), int(hw[1])
-    out = np.zeros((len(mask_logits), h, w), dtype=bool)
+    out = PackedMasks.empty(len(mask_logits), h, w)
     for i, m in enumerate(mask_logits):
-        out[i] = cv2.resize(np.ascontiguousarray(m, dtype=np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0
+        out.set(i, cv2.resize(np.ascontiguousarray(m, dtype=np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0)
     return out
 
 
 def _empty(hw) -> Proposals:
     h, w = hw
-    return Proposals(np.zeros((0, h, w), bool), np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
+    return Proposals(PackedMasks.empty(0, h, w), np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
 
 
 class Sam3Proposer:
     """Text-prompted SAM 3 proposals from a bundle's graphs, with no torch.
 
     The image is encoded once; the precomputed prompt features are decoded ``chunk_size`` prompts
-    per call; the mask head runs only for prompts with a query above the threshold and only for those
-    queries (the pixel decoder is ~120 GFLOPs per prompt at full size). ``last_info`` holds counts.
+    per call; the mask head runs only for prompts with a query above the threshold, one prompt per call,
+    and only for those queries (the pixel decoder is ~120 GFLOPs per prompt at full size). Masks are
+    bit-packed as they are upsampled (runtime/masks.py). ``last_info`` holds counts.
     """
 
     def __init__(self, vision, decoder, mask, prompt_features: np.ndarray, prompt_mask: np.ndarray, prep=None):
@@ -189,23 +198,22 @@ class Sam3Proposer:
             timings["prompt_decoding"] += time.perf_counter() - t
             if not len(rows):
                 continue
-            t = time.perf_counter()
-            q_idx = [np.flatnonzero(keep[r]) for r in rows]
-            logits = self.mask_logits(feats, dec, rows, chunk[rows], q_idx)
-            timings["mask_decoding"] += time.perf_counter() - t
-            t = time.perf_counter()
-            for r, q, lg in zip(rows, q_idx, logits):
-                masks.append(upsample_masks(lg, hw))
-                b = np.clip(dec["pred_boxes"][r, q].astype(np.float32) * scale, 0, scale)
-                boxes.append(b)
+            for r in rows:  # one prompt per mask-head call: its peak grows ~0.5 GB per prompt, its time does not shrink
+                t = time.perf_counter()
+                q = np.flatnonzero(keep[r])
+                (logits,) = self.mask_logits(feats, dec, np.array([r]), chunk[[r]], [q])
+                timings["mask_decoding"] += time.perf_counter() - t
+                t = time.perf_counter()
+                masks.append(upsample_masks(logits, hw))
+                boxes.append(np.clip(dec["pred_boxes"][r, q].astype(np.float32) * scale, 0, scale))
                 scores.append(sc[r, q])
                 pids.append(np.full(len(q), int(chunk[r]), np.int32))
-            timings["mask_upsampling"] += time.perf_counter() - t
+                timings["mask_upsampling"] += time.perf_counter() - t
+                kept += len(q)
             hits += len(rows)
-            kept += int(sum(len(q) for q in q_idx))
         self.last_info = {"prompts": int(len(ids)), "prompts_with_hits": hits, "kept_queries": kept,
                           "image_encodings": 1, "decoder_calls": -(-len(ids) // chunk_size) if len(ids) else 0}
         if not masks:
             return _empty(hw), timings
-        return Proposals(np.concatenate(masks), np.concatenate(boxes).astype(np.float32),
+        return Proposals(PackedMasks.concatenate(masks), np.concatenate(boxes).astype(np.float32),
                          np.concatenate(scores).astype(np.float32), np.concatenate(pids)), timings

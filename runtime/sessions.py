@@ -3,6 +3,9 @@ provider, threads and optimisation level chosen in one place."""
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,12 +75,19 @@ class SessionOptions:
     ``mem_arena`` is off by default: with onnxruntime's CPU arena each session keeps the peak of every
     run it has seen (the SAM 3 vision graph alone grows to 7.6 GB over two images at full size, against
     5.0 GB without the arena, and runs no slower without it).
+
+    ``release_buffers`` (on by default): without the arena, glibc malloc still keeps freed buffers of
+    up to 32 MB in its heaps, so after the vision graph the process holds ~2.5 GB it no longer uses and
+    every later stage adds its own peak on top (34 prompts on a noise frame: 12.0 GB). With it, the
+    first session sets glibc's mmap threshold to 1 MB (``mallopt(M_MMAP_THRESHOLD)``, process-wide): a
+    large buffer is unmapped when freed. Measured at full size: peak 6.9 -> 5.3 GB, no slower.
     """
 
     providers: tuple[str, ...] = ("cpu",)
     threads: int | None = None
     opt_level: str = "all"
     mem_arena: bool = False
+    release_buffers: bool = True
     engine: str = "onnxruntime"  # or "openvino" (runtime/openvino_engine.py)
     compute: str = "auto"  # openvino: "auto" (bf16 where the CPU has the units, else fp32), "fp32", "bf16"
 
@@ -118,9 +128,26 @@ def resolve_providers(names) -> list[str]:
     return resolved
 
 
+M_MMAP_THRESHOLD = -3  # glibc malloc.h
+MMAP_THRESHOLD_BYTES = 1 << 20
+
+
+@functools.cache
+def release_large_buffers() -> bool:
+    """Have glibc serve allocations >= 1 MB with mmap, so freed tensors go back to the OS at once (see
+    ``SessionOptions.release_buffers``). False where the C library is not glibc (nothing changes)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    except (OSError, AttributeError):
+        return False
+
+
 def make_session(model: str | os.PathLike | bytes, options: SessionOptions | None = None) -> ort.InferenceSession:
     """Create an InferenceSession from a path (external data beside it) or serialized bytes."""
     options = options or SessionOptions()
+    if options.release_buffers:
+        release_large_buffers()
     if options.engine == "openvino":
         from clon.runtime.openvino_engine import EngineError, OpenVINOSession
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from clon.benchmarks.latency.constants import (NETWORK_STAGES, PAPER_ROWS, TARGET_DECODER_GB_PER_PROMPT, TARGET_FLOOR_RATIO,
-                                             TARGET_NMS_SPEEDUP, TARGET_NON_NETWORK, TARGET_PEAK_RSS_GB,
+                                             TARGET_NMS_SPEEDUP, TARGET_NON_NETWORK, TARGET_PEAK_RSS_GB, TARGET_PEAK_RSS_INT8_GB, INT8_PATH,
                                              TARGET_REF_RATIO_10, TARGET_REF_RATIO_122)
 from clon.benchmarks.latency.stats import linear_fit
 
@@ -149,6 +149,11 @@ def targets(results: list[dict], primary: str, sizes, micro: dict | None, full_s
     out.append({"name": f"peak RSS {primary} (GB)", "target": f"<= {TARGET_PEAK_RSS_GB} (full size fp32)", "value": max(peaks) if peaks else None,
                 "how": "max over sizes, warm-up images included" + ("" if full_size else " (tiny models)"),
                 "met": None if not peaks or not full_size else max(peaks) <= TARGET_PEAK_RSS_GB})
+    int8 = [max(idx[(INT8_PATH, n)]["peak_rss_gb"], idx[(INT8_PATH, n)].get("warmup_peak_rss_gb") or 0.0) for n in sizes if (INT8_PATH, n) in idx]
+    if int8:
+        out.append({"name": f"peak RSS {INT8_PATH} (GB)", "target": f"<= {TARGET_PEAK_RSS_INT8_GB} (full size int8)", "value": max(int8),
+                    "how": "max over sizes, warm-up images included" + ("" if full_size else " (tiny models)"),
+                    "met": None if not full_size else max(int8) <= TARGET_PEAK_RSS_INT8_GB})
     if micro and micro.get("nms"):
         row = min(micro["nms"], key=lambda r: abs(r["masks"] - 200))
         out.append({"name": f"numba NMS speed-up at {row['masks']} masks", "target": f">= {TARGET_NMS_SPEEDUP}x", "value": row["speedup"],
@@ -164,4 +169,5 @@ def size_bound_targets(primary: str) -> set[str]:
     """Targets whose goal holds for full-size models only (model-free kernels such as NMS are judged at any size)."""
     return {"reference / clon at 122 prompts", "reference / clon at 10 prompts", "clon total / floor",
             "clon image encoder / PyTorch sdpa's",
-            "non-network share of clon total (%)", "decoder memory per prompt (GB)", f"peak RSS {primary} (GB)"}
+            "non-network share of clon total (%)", "decoder memory per prompt (GB)", f"peak RSS {primary} (GB)",
+            f"peak RSS {INT8_PATH} (GB)"}

@@ -78,7 +78,6 @@ def build_path(spec: dict, bundle):
     prep = bundle.manifest.descriptor
     descriptor = DescriptorExtractor(sessions["dinov3"], prep)
     if kind == "torch":
-    
         arrays = bundle.arrays
         proposer = Sam3Proposer(sessions["sam3_vision"], sessions["sam3_decoder"], sessions["sam3_mask"],
                                 arrays["prompt_features"], arrays["prompt_mask"], bundle.manifest.sam3)
@@ -109,11 +108,10 @@ def floor_pass(proposer, descriptor, rgb, n_prompts: int, score_threshold: float
         keep = query_scores(dec["pred_logits"], dec["presence_logits"])[0] > score_threshold
         if keep.any():
             hits.append((pid, dec, np.flatnonzero(keep)))
-    if hits:  # one mask-head call for every kept query of every prompt
-        merged = {k: np.concatenate([h[1][k] for h in hits]) for k in ("queries", "memory")}
+    for pid, dec, q in hits:  # one mask-head call per hit prompt, as the runtime does (its time is linear in prompts)
         t0 = time.perf_counter()
-        proposer.mask_logits(feats, merged, np.arange(len(hits)), np.array([h[0] for h in hits], np.int64), [h[2] for h in hits])
-        stages["mask_decoding"] = time.perf_counter() - t0
+        proposer.mask_logits(feats, dec, np.array([0]), np.array([pid], np.int64), [q])
+        stages["mask_decoding"] += time.perf_counter() - t0
     if len(crops):
         t0 = time.perf_counter()
         descriptor.run(crops)

@@ -179,7 +179,7 @@ def test_reference_postprocess_matches_the_runtime_upsampling():
     keep = np.flatnonzero(query_scores(logits, presence)[0] > thr)
     assert len(keep) == 3 and m.shape == (3, 48, 64) and b.shape == (3, 4)
     assert np.allclose(b, boxes[0, keep] * [64, 48, 64, 48])
-    ours = upsample_masks(masks[0, keep], (48, 64))
+    ours = upsample_masks(masks[0, keep], (48, 64)).unpack()
     assert np.mean(m == ours) > 0.995  # same bilinear (half-pixel centres); only ties at 0 may differ
 
 
@@ -223,6 +223,14 @@ def test_projection_ratios_and_targets():
                  "non-network share of clon total (%)", "peak RSS clon-fp32 (GB)"):
         assert tiny[name]["met"] is None and tiny[name]["judged"] == latency.NOT_MEANINGFUL_TINY, name
     assert tiny["numba NMS speed-up at 200 masks"]["judged"] == "NO"  # a model-free kernel is judged at any size
+    int8 = _rows("clon-int8", lambda p: 5 + 1.0 * p)
+    for row, peak in zip(int8["rows"], (2.4, 2.2)):
+        row["peak_rss_gb"], row["warmup_peak_rss_gb"] = 2.0, peak  # the warm-up image's peak counts
+    t8 = {x["name"]: x for x in latency.targets(results + [int8], "clon-fp32", (2, 3), None, full_size=True)}["peak RSS clon-int8 (GB)"]
+    assert t8["value"] == pytest.approx(2.4) and t8["met"] is True and t8["target"].startswith("<= 2.5")
+    int8["rows"][1]["peak_rss_gb"] = 2.6
+    t8 = {x["name"]: x for x in latency.targets(results + [int8], "clon-fp32", (2, 3), None, full_size=True)}["peak RSS clon-int8 (GB)"]
+    assert t8["judged"] == "NO"
     one = latency.projection({10: results[1]["rows"][0]}, "reference")
     assert one(20) == pytest.approx(0.05 * 200 + 0.95 * 200 * 2)  # per-prompt stages scale, the rest is fixed
 

@@ -64,3 +64,41 @@ def test_fused_export_uses_multihead_attention_and_chunked_matches_it(tiny_model
     chunked_out = ort.InferenceSession(str(chunked), providers=["CPUExecutionProvider"]).run(None, feed)
     for a, b in zip(fused_out, chunked_out):
         assert np.abs(a - b).max() <= 1e-5 * max(1.0, float(np.ptp(b)))
+
+
+def test_token_major_vit_attention_equals_the_stock_forward(tiny_models):
+    from clon.export.sam3_onnx import Sam3VisionGraph, example_inputs, vision_attention
+
+    sam3, _ = tiny_models
+    x = example_inputs(sam3.model)["pixel_values"]
+    graph = Sam3VisionGraph(sam3.model).eval()
+    with torch.no_grad():
+        stock = graph(x)
+        with vision_attention(sam3.model):
+            lean = graph(x)
+            with exporting("fused", None):  # the fused op's torch body: sdpa on the same tokens
+                fused = graph(x)
+        again = graph(x)  # the context put the stock forward back
+    for a, b, c, d in zip(stock, lean, fused, again):
+        np.testing.assert_allclose(b, a, atol=1e-5)
+        np.testing.assert_allclose(c, a, atol=1e-5)
+        np.testing.assert_array_equal(d, a)
+
+
+@pytest.mark.parametrize("approximate", ["none", "tanh"])
+def test_exported_gelu_is_fused_by_onnxruntime_and_exact(tmp_path, approximate):
+    import onnxruntime as ort
+
+    from clon.export.sam3_onnx import export_graph
+
+    lin = torch.nn.Sequential(torch.nn.Linear(8, 32), torch.nn.GELU(approximate=approximate)).eval()
+    x = torch.randn(4, 8)
+    with exporting("fused", None):
+        path = export_graph(lin, [x], tmp_path / "gelu.onnx", ("x",), ("y",), None, {})
+    so = ort.SessionOptions()
+    so.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    (y,) = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]).run(None, {"x": x.numpy()})
+    np.testing.assert_allclose(y, lin(x).detach().numpy(), atol=1e-6)
+    if approximate == "none":  # onnxruntime's GeluFusion matched the exported pattern: one kernel, no Erf
+        ops = {op for _, op in _op_types(tmp_path / "optimized.onnx")}
+        assert "Gelu" in ops and "Erf" not in ops, ops

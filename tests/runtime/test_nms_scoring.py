@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from clon.runtime import scoring
-from clon.runtime.nms import mask_iou_matrix, mask_nms, mask_nms_reference
+from clon.runtime.masks import PackedMasks
+from clon.runtime.nms import mask_boxes_areas, mask_iou_matrix, mask_nms, mask_nms_reference
 
 
 def _random_masks(rng, n, h, w):
@@ -18,7 +19,7 @@ def _random_masks(rng, n, h, w):
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("tau", [0.0, 0.3, 0.5, 0.8])
-@pytest.mark.parametrize("width", [64, 61])  # 61: not a whole number of 8-pixel words
+@pytest.mark.parametrize("width", [64, 61, 130])  # 61, 130: not a whole number of 64-pixel words
 def test_mask_nms_matches_numpy_reference(seed, tau, width):
     rng = np.random.default_rng(seed)
     masks = _random_masks(rng, 40, 48, width)
@@ -28,24 +29,34 @@ def test_mask_nms_matches_numpy_reference(seed, tau, width):
     keep = mask_nms(masks, scores, tau)
     ref = mask_nms_reference(masks, scores, tau)
     assert keep.tolist() == ref.tolist()
+    assert mask_nms(PackedMasks.pack(masks), scores, tau).tolist() == ref.tolist()  # what the detector passes
     # kept masks never overlap above tau
     iou = mask_iou_matrix(masks[keep])
     np.fill_diagonal(iou, 0)
     assert iou.max(initial=0) <= tau
 
 
-def test_word_kernel_boxes_and_areas_match_numpy():
-    from clon.runtime.nms import _as_words, _boxes_areas_kernel
-
+@pytest.mark.parametrize("width", [45, 64, 200])
+def test_word_kernel_boxes_and_areas_match_numpy(width):
     rng = np.random.default_rng(7)
-    masks = _random_masks(rng, 12, 30, 45)
+    masks = _random_masks(rng, 12, 30, width)
     masks[2] = False
-    boxes, areas = _boxes_areas_kernel(_as_words(masks))
+    masks[4, 10, width - 1] = True  # the last pixel of a row: the padded word's edge
+    masks[5, :, 0] = True
+    boxes, areas = mask_boxes_areas(masks)
     assert areas.tolist() == masks.reshape(12, -1).sum(axis=1).tolist()
     for k, m in enumerate(masks):
         ys, xs = np.nonzero(m)
         want = [ys.min(), xs.min(), ys.max(), xs.max()] if len(ys) else [0, 0, -1, -1]
         assert boxes[k].tolist() == want
+
+
+def test_mask_nms_refuses_scores_that_do_not_fit():
+    m = np.zeros((3, 4, 4), bool)
+    with pytest.raises(ValueError, match=r"scores must be \[N\] = \[3\]"):
+        mask_nms(PackedMasks.pack(m), np.zeros(2))
+    with pytest.raises(ValueError, match="NaN"):
+        mask_nms(m, np.array([0.1, np.nan, 0.2]))
 
 
 def test_mask_nms_hand_case():

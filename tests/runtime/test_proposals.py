@@ -70,13 +70,15 @@ def test_proposals_equal_the_reference_forward(proposer, tiny_models):
     n_ref = sum(len(s) for _, _, s in ref)
     assert 0 < len(props) == n_ref
     assert proposer.last_info["kept_queries"] == n_ref and proposer.last_info["image_encodings"] == 1
-    assert props.masks.shape == (n_ref, 90, 130) and props.masks.dtype == bool
+    assert props.masks.shape == (n_ref, 90, 130)
+    masks = props.masks.unpack()
+    assert masks.shape == (n_ref, 90, 130) and masks.dtype == bool
     for p, (m, b, s) in enumerate(ref):
         sel = props.prompt_ids == p
         np.testing.assert_allclose(props.scores[sel], s, atol=1e-5)
         np.testing.assert_allclose(props.boxes_xyxy[sel], np.clip(b, 0, [130, 90, 130, 90]), atol=1e-3)
         if len(m):
-            agree = (props.masks[sel] == m).mean()
+            agree = (masks[sel] == m).mean()
             assert agree > 0.999, (p, agree)  # only pixels whose logit is ~0 may flip
 
 
@@ -87,7 +89,7 @@ def test_chunking_does_not_change_proposals(proposer):
     assert len(a) == len(b)
     np.testing.assert_array_equal(a.prompt_ids, b.prompt_ids)
     np.testing.assert_allclose(a.scores, b.scores, atol=1e-5)
-    assert (a.masks != b.masks).mean() < 1e-4
+    assert (a.masks.unpack() != b.masks.unpack()).mean() < 1e-4
 
 
 def test_no_hits_gives_empty_proposals_and_no_mask_calls(proposer):

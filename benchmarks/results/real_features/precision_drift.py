@@ -54,9 +54,10 @@ def main(argv=None) -> int:
             continue
         n_images += 1
         n_props += len(props.masks)
+        masks = props.masks.unpack()
         out = {}
         for n, d in dets.items():
-            q_cls, _, _ = d.descriptor.describe(rgb, props.masks, props.boxes_xyxy)
+            q_cls, _, _ = d.descriptor.describe(rgb, masks, props.boxes_xyxy)
             s_sem, _ = scoring.semantic_scores(q_cls, d.templates.cls, d.config.top_k_sem)
             out[n] = (np.asarray(q_cls, np.float64), np.asarray(s_sem, np.float64))
         q0, s0 = out["fp32"]
