@@ -67,8 +67,8 @@ def vit_attention_forward(self, hidden_states, position_embeddings, **kwargs):
 
     The stock forward transposes q/k/v to [B, heads, L, d] for the rotary embedding and the fused
     attention transposes them back, 5 full-tensor copies per layer; here the rotary cos/sin broadcast
-    over the heads and the tokens go to :func:`attend_tokens` as they are (8-layer profile: the rotary
-    part 73 -> 44 ms per layer). Same arithmetic as the stock forward (parity is checked against it).
+    over the heads and the tokens go to :func:`attend_tokens` as they are (one full-size windowed layer's
+    rotary part: 73 -> 44 ms in onnxruntime). Same arithmetic as the stock forward (parity checks it).
     """
     from transformers.models.sam3.modeling_sam3 import rotate_pairwise
 
