@@ -2,8 +2,9 @@
 
     python -m clon.benchmarks.latency.stage_memory --bundle full.clon --image noise --threshold 0.4336 --out mem.json
 
-A thread samples VmRSS every 10 ms and charges each sample to the stage running then (SAM 3 vision,
-decoder, mask head, mask upsampling, NMS, descriptor; "other" for the rest of ``Detector.detect``). The
+A thread samples VmRSS every 10 ms (and each stage at its start and end) and charges each sample to the
+stage running then (SAM 3 vision, decoder, mask head, mask upsampling, NMS, descriptor; "other" for the
+rest of ``Detector.detect``). The
 stages are found by wrapping the runtime's own methods for the duration of the run. ``--image noise``
 (uniform noise) is the worst case for memory: on a random-weight bundle far more queries pass a
 calibrated threshold there than on a scene (34 prompts: 6,751 kept queries against 1,427).
@@ -44,10 +45,12 @@ class StageSampler:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
+    def sample(self, label: str) -> None:
+        self.peaks[label] = max(self.peaks.get(label, 0.0), rss_gb())
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            r, label = rss_gb(), self.label
-            self.peaks[label] = max(self.peaks.get(label, 0.0), r)
+            self.sample(self.label)
             time.sleep(self.interval)
 
     def __enter__(self):
@@ -71,9 +74,11 @@ def staged(sampler: StageSampler):
 
         def wrapper(*a, _fn=fn, _label=label, **k):
             prev, sampler.label = sampler.label, _label
+            sampler.sample(_label)  # a stage shorter than the sampling interval is still seen at its ends
             try:
                 return _fn(*a, **k)
             finally:
+                sampler.sample(_label)
                 sampler.label = prev
 
         saved.append((target, name, fn))
