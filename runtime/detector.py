@@ -26,7 +26,7 @@ from clon.runtime.descriptors import DescriptorExtractor, mask_boxes
 from clon.runtime.detections import TIMING_KEYS, Detections
 from clon.runtime.config import PROMPT_SETS, ConfigError, DetectorConfig  # noqa: F401 (DetectorConfig, ConfigError: public here too)
 from clon.runtime.io import InputError, check_depth, check_K, check_rgb
-from clon.runtime.nms import mask_boxes_areas, mask_nms
+from clon.runtime.nms import mask_nms
 from clon.runtime.proposals import Proposals
 
 def select_prompts(prompts: Sequence[PromptEntry], prompt_set: str) -> np.ndarray:
@@ -274,9 +274,7 @@ class Detector:
         counts = {"prompts": int(len(self.prompt_ids)) if self.proposer is not None else 0, "proposals": len(props)}
 
         t0 = time.perf_counter()
-        _, areas = mask_boxes_areas(props.masks)
-        props = props.select(np.flatnonzero(areas >= cfg.min_mask_area))
-        props = props.select(mask_nms(props.masks, props.scores, cfg.tau_iou))
+        props = props.select(mask_nms(props.masks, props.scores, cfg.tau_iou, min_area=cfg.min_mask_area))
         masks = props.masks.unpack()  # bool only for the survivors
         timings["nms"] = time.perf_counter() - t0
         counts["proposals_nms"] = len(props)

@@ -173,9 +173,10 @@ def mask_boxes_areas(masks) -> tuple[np.ndarray, np.ndarray]:
     return _boxes_areas_kernel(words)
 
 
-def mask_nms(masks, scores: np.ndarray, tau_iou: float = TAU_IOU) -> np.ndarray:
+def mask_nms(masks, scores: np.ndarray, tau_iou: float = TAU_IOU, min_area: int = 0) -> np.ndarray:
     """Greedy mask-IoU NMS (numba) over bool [N,H,W] or ``PackedMasks``. Returns kept indices in
-    descending-score order."""
+    descending-score order. Masks under ``min_area`` pixels take no part (neither kept nor suppressing):
+    the same as dropping them first, from the one areas pass NMS makes anyway."""
     if not 0.0 <= tau_iou <= 1.0:
         raise ValueError(f"mask NMS: tau_iou must be in [0, 1], got {tau_iou}")
     if not isinstance(masks, PackedMasks):
@@ -186,4 +187,7 @@ def mask_nms(masks, scores: np.ndarray, tau_iou: float = TAU_IOU) -> np.ndarray:
         return np.zeros(0, dtype=np.int64)
     words = packed.words()
     boxes, areas = _boxes_areas_kernel(words)
-    return _nms_kernel(words, score_order(scores).astype(np.int64), boxes, areas, float(tau_iou))
+    order = score_order(scores).astype(np.int64)
+    if min_area > 0:
+        order = order[areas[order] >= min_area]
+    return _nms_kernel(words, order, boxes, areas, float(tau_iou))

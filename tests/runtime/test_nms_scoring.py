@@ -187,3 +187,18 @@ def test_renormalised_weights_and_fusion():
     assert idx.tolist() == [1, 1, 1, 0]
     np.testing.assert_allclose(score, f.max(axis=1))
     assert keep.tolist() == (f.max(axis=1) > 0.5).tolist()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_min_area_equals_dropping_small_masks_first(seed):
+    rng = np.random.default_rng(seed)
+    masks = _random_masks(rng, 40, 48, 61)
+    masks[rng.integers(0, 40, 8)] = False
+    for i in rng.integers(0, 40, 6):
+        masks[i] = False
+        masks[i, 3, 5:8] = True  # 3 px, below min_area: must neither be kept nor suppress another mask
+    scores = rng.random(40)
+    big = np.flatnonzero(masks.reshape(40, -1).sum(axis=1) >= 16)
+    want = big[mask_nms_reference(masks[big], scores[big], 0.3)]
+    assert mask_nms(masks, scores, 0.3, min_area=16).tolist() == want.tolist()
+    assert mask_nms(masks, scores, 0.3, min_area=0).tolist() == mask_nms_reference(masks, scores, 0.3).tolist()
