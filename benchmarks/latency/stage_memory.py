@@ -106,9 +106,15 @@ def main(argv=None) -> int:
     from clon.benchmarks.latency.synthetic import synthetic_scene
     from clon.runtime.detector import Detector, DetectorConfig
 
-    config = DetectorConfig() if args.threshold is None else DetectorConfig(score_threshold=args.threshold)
+    from clon.errors import ClonError
+
     rss_start = rss_gb()
-    det = Detector.from_bundle(args.bundle, config)
+    try:
+        config = DetectorConfig() if args.threshold is None else DetectorConfig(score_threshold=args.threshold)
+        det = Detector.from_bundle(args.bundle, config)
+    except ClonError as exc:  # bad threshold, unreadable or hostile bundle: one line, no traceback
+        print(f"stage_memory: {exc}", file=sys.stderr)
+        return 2
     rss_loaded = rss_gb()
     rgb, depth, K = synthetic_scene()
     if args.image == "noise":

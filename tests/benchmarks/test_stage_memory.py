@@ -23,3 +23,13 @@ def test_every_stage_is_seen_and_the_wrappers_are_removed(tiny_models, tiny_expo
     assert all(v >= res["rss_start_gb"] > 0 for v in image["peak_gb"].values())
     assert proposals.Sam3Proposer.encode_image is original
     assert "RANDOM WEIGHTS" in capsys.readouterr().out
+
+
+def test_a_bad_bundle_or_threshold_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "not-a-bundle.clon"
+    bad.write_bytes(b"garbage")
+    assert stage_memory.main(["--bundle", str(bad)]) == 2
+    assert stage_memory.main(["--bundle", str(bad), "--threshold", "1.5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("stage_memory: ") for line in err)
+    assert "score_threshold must be in [0, 1], got 1.5" in err[1]
