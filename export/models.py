@@ -363,3 +363,33 @@ def unwrap(obj):
     Not ``getattr(obj, "model")``: ``DINOv3ViTModel.model`` is its encoder.
     """
     return obj.model if isinstance(obj, (LoadedSam3, LoadedDinov3)) else obj
+
+
+def free_model(holder, attr: str = "model") -> None:
+    """Drop ``holder.<attr>`` (a torch module) so that its memory goes back to the OS.
+
+    transformers' ``compile_compatible_method_lru_cache`` (``pytorch_utils.py``; e.g.
+    ``Sam3DetrDecoder._get_coords``) keys its cache on ``self``, so after a forward the cache keeps that
+    submodule alive, and through its weights the whole checkpoint file, which ``from_pretrained`` maps as
+    one piece (3.0 GB of SAM 3 still resident after the model was dropped, measured). The caches of every
+    class in the model's modeling modules are cleared too."""
+    import functools
+    import gc
+    import sys
+
+    model = getattr(holder, attr)
+    names = {type(m).__module__ for m in model.modules()} if model is not None else set()
+    setattr(holder, attr, None)
+    del model
+    for name in names:
+        for cls in [v for v in vars(sys.modules[name]).values() if isinstance(v, type)]:
+            for fn in vars(cls).values():
+                fn = getattr(fn, "__func__", fn)  # staticmethod / classmethod
+                for cell in getattr(fn, "__closure__", None) or ():
+                    try:
+                        cached = cell.cell_contents
+                    except ValueError:  # an empty cell
+                        continue
+                    if isinstance(cached, functools._lru_cache_wrapper):
+                        cached.cache_clear()
+    gc.collect()

@@ -4,15 +4,19 @@ The SAM 3 split graphs are checked against ``Sam3Model.forward`` itself (boxes, 
 the mask head over all queries), on a padded batch of prompts of different lengths, so the wrappers'
 deviations (chunked attention, shared first layer, split mask head) are covered too. An error counts
 relative to the output's range (max - min of the reference); export fails above the tolerance.
+Each graph's case (feeds and torch outputs) is computed first, then the torch model is freed, then
+the graphs run one session at a time: export never holds a model and a graph session at once.
 """
 
 from __future__ import annotations
 
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from clon.artifacts.manifest import GRAPH_SIGNATURES, SAM3_GRAPHS
 from clon.errors import ClonError
 
 from .models import unwrap
@@ -86,8 +90,23 @@ def _session(path: Path, session_options=None):
     return make_session(Path(path), session_options)
 
 
-def sam3_parity(sam3, graphs: dict[str, Path], tokenizer, phrases=PARITY_PHRASES, session_options=None, seed: int = 0):
-    """Return (report {graph: {output: err}}, ranges) for the four SAM 3 graphs."""
+@dataclass
+class GraphCase:
+    """One graph's parity case: its feeds (one per call) and the torch reference of each checked output,
+    concatenated over the calls. Cases are computed with the torch model and checked after it is freed,
+    so export holds the model or one graph session, never both (its peak memory)."""
+
+    graph: str
+    feeds: list[dict[str, np.ndarray]]
+    reference: dict[str, np.ndarray]
+
+
+def _cat(parts: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def sam3_cases(sam3, tokenizer, phrases=PARITY_PHRASES, seed: int = 0) -> list[GraphCase]:
+    """The four SAM 3 graphs' cases: one image, a padded batch of prompts in chunks of PARITY_CHUNK."""
     import torch
     from transformers.models.sam3.modeling_sam3 import Sam3VisionEncoderOutput
 
@@ -104,29 +123,12 @@ def sam3_parity(sam3, graphs: dict[str, Path], tokenizer, phrases=PARITY_PHRASES
     ids = np.array([e.ids for e in enc], np.int64)
     mask = np.array([e.attention_mask for e in enc], np.int64)
     p = len(phrases)
-    report, ranges = {}, {}
-
-    def add(graph, name, ref, got):
-        report.setdefault(graph, {})[name] = max_abs_err(ref, got)
-        ranges.setdefault(graph, {})[name] = output_range(ref)
-
     chunks = [slice(s, s + PARITY_CHUNK) for s in range(0, p, PARITY_CHUNK)]
-
-    def cat(parts):
-        return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
     with torch.no_grad(), default_attention(model):
         vis_t = [t.numpy() for t in Sam3VisionGraph(model)(torch.from_numpy(pixels))]
-        vis_o = _session(graphs["sam3_vision"], session_options).run(None, {"pixel_values": pixels})
-        for n, r, g in zip(("fpn_0", "fpn_1", "fpn_2", "pos_2"), vis_t, vis_o):
-            add("sam3_vision", n, r, g)
-        del vis_o
-
         text_t = model.text_projection(model.text_encoder(input_ids=torch.from_numpy(ids),
-                                                          attention_mask=torch.from_numpy(mask)).last_hidden_state)
-        text_t = text_t.numpy()
-        (text_o,) = _session(graphs["sam3_text"], session_options).run(None, {"input_ids": ids, "attention_mask": mask})
-        add("sam3_text", "text_features", text_t, text_o)
+                                                          attention_mask=torch.from_numpy(mask)).last_hidden_state).numpy()
 
         # reference: the stock forward on the torch vision features of this image, broadcast over prompts
         def stock(c):
@@ -138,29 +140,32 @@ def sam3_parity(sam3, graphs: dict[str, Path], tokenizer, phrases=PARITY_PHRASES
             out = model(vision_embeds=vis_embeds, input_ids=torch.from_numpy(ids[c]), attention_mask=torch.from_numpy(mask[c]))
             return [t.numpy() for t in (out.pred_boxes, out.pred_logits, out.presence_logits, out.pred_masks)]
 
-        ref = [cat(parts) for parts in zip(*(stock(c) for c in chunks))]
+        boxes, logits, presence, masks = (_cat(list(parts)) for parts in zip(*(stock(c) for c in chunks)))
         dec_in = {"fpn_2": vis_t[2], "pos_2": vis_t[3], "text_features": text_t, "text_mask": mask}
-        decoder = _session(graphs["sam3_decoder"], session_options)
-        dec_o = [cat(parts) for parts in zip(*(decoder.run(None, {**dec_in, "text_features": text_t[c], "text_mask": mask[c]})
-                                                for c in chunks))]
+        decoder = Sam3DecoderGraph(model)
+
+        def wrapped(c):  # the export wrapper's queries and memory, which the mask head takes
+            return [t.numpy() for t in decoder(*(torch.from_numpy(v if k.startswith(("fpn", "pos")) else v[c])
+                                                 for k, v in dec_in.items()))[3:]]
+
+        queries, memory = (_cat(list(parts)) for parts in zip(*(wrapped(c) for c in chunks)))
         del decoder
-        for name, r, g in zip(("pred_boxes", "pred_logits", "presence_logits"), ref[:3], dec_o[:3]):
-            add("sam3_decoder", name, r, g)
-        q_t, mem_t = Sam3DecoderGraph(model)(*(torch.from_numpy(dec_in[k]) for k in dec_in))[3:]
-        add("sam3_decoder", "queries", q_t.numpy(), dec_o[3])
-        add("sam3_decoder", "memory", mem_t.numpy(), dec_o[4])
-        del dec_o
 
-        mask_in = {"fpn_0": vis_t[0], "fpn_1": vis_t[1], "memory": mem_t.numpy(), "text_features": text_t,
-                   "text_mask": mask, "queries": q_t.numpy()}
-        head = _session(graphs["sam3_mask"], session_options)
-        masks = cat([head.run(None, {k: (v if k.startswith("fpn") else v[c]) for k, v in mask_in.items()})[0] for c in chunks])
-        add("sam3_mask", "pred_masks", ref[3], masks)
-    return report, ranges
+    vision, text, decoder, mask_head = SAM3_GRAPHS
+    mask_in = {"memory": memory, "text_features": text_t, "text_mask": mask, "queries": queries}
+    return [
+        GraphCase(vision, [{"pixel_values": pixels}], dict(zip(GRAPH_SIGNATURES[vision][1], vis_t))),
+        GraphCase(text, [{"input_ids": ids, "attention_mask": mask}], {"text_features": text_t}),
+        GraphCase(decoder, [{**dec_in, "text_features": text_t[c], "text_mask": mask[c]} for c in chunks],
+                  {"pred_boxes": boxes, "pred_logits": logits, "presence_logits": presence, "queries": queries,
+                   "memory": memory}),
+        GraphCase(mask_head, [{"fpn_0": vis_t[0], "fpn_1": vis_t[1], **{k: v[c] for k, v in mask_in.items()}} for c in chunks],
+                  {"pred_masks": masks}),
+    ]
 
 
-def dinov3_parity(descriptor, graph: Path, batch: int = 3, session_options=None, seed: int = 0):
-    """The descriptor graph (any backbone of ``export/descriptors.py``) against its torch module."""
+def dinov3_cases(descriptor, batch: int = 3, seed: int = 0) -> list[GraphCase]:
+    """The descriptor graph's case (any backbone of ``export/descriptors.py``): a batch of example crops."""
     import torch
 
     from .descriptors import as_descriptor
@@ -170,34 +175,55 @@ def dinov3_parity(descriptor, graph: Path, batch: int = 3, session_options=None,
     crops = example_crops(batch, seed + 1, size=desc.prep["size"])
     with torch.no_grad():
         cls_t, patch_t = (t.numpy() for t in desc.graph(crops))
-    cls_o, patch_o = _session(graph, session_options).run(None, {"pixel_values": crops.numpy()})
-    report = {"dinov3": {"cls_token": max_abs_err(cls_t, cls_o), "patch_tokens": max_abs_err(patch_t, patch_o)}}
-    ranges = {"dinov3": {"cls_token": output_range(cls_t), "patch_tokens": output_range(patch_t)}}
+    return [GraphCase("dinov3", [{"pixel_values": crops.numpy()}], {"cls_token": cls_t, "patch_tokens": patch_t})]
+
+
+def graph_errors(cases: list[GraphCase], graphs: dict[str, Path], session_options=None) -> tuple[dict, dict]:
+    """Return (report {graph: {output: max abs err}}, ranges) of ``graphs`` on ``cases``, one session at a time."""
+    report, ranges = {}, {}
+    for case in cases:
+        session = _session(graphs[case.graph], session_options)
+        names = GRAPH_SIGNATURES[case.graph][1]
+        calls = [dict(zip(names, session.run(None, feed))) for feed in case.feeds]
+        del session
+        for name, ref in case.reference.items():
+            got = _cat([call[name] for call in calls])
+            report.setdefault(case.graph, {})[name] = max_abs_err(ref, got)
+            ranges.setdefault(case.graph, {})[name] = output_range(ref)
+        del calls
     return report, ranges
 
 
-def run_parity(sam3, dinov3, exported, tolerance: float = 1e-4, precision: str | None = None,
-               session_options=None, phrases=PARITY_PHRASES) -> dict:
-    """Parity of every graph in ``exported`` (``ExportedGraphs``); raises ``ParityError`` above tolerance.
+def dinov3_parity(descriptor, graph: Path, batch: int = 3, session_options=None, seed: int = 0):
+    """(report, ranges) of the descriptor graph against its torch module."""
+    return graph_errors(dinov3_cases(descriptor, batch, seed), {"dinov3": graph}, session_options)
 
-    Returns {graph: {output: max_abs_err}} for the manifest. fp16/int8 graphs are held to their
-    precision's own bound (see ``quantize.PRECISION_TOLERANCE``).
-    """
-    precision = precision or getattr(exported, "precision", "fp32")
-    graphs = exported.graphs if hasattr(exported, "graphs") else dict(exported)
+
+def check_graphs(cases: list[GraphCase], graphs: dict[str, Path], tolerance: float = 1e-4, precision: str = "fp32",
+                 session_options=None) -> dict:
+    """Parity of ``graphs`` on ``cases``; raises ``ParityError`` above tolerance, returns the report for the
+    manifest. fp16/int8 graphs are held to their precision's own bound (``quantize.PRECISION_TOLERANCE``)."""
+    report, ranges = graph_errors(cases, graphs, session_options)
+    check(report, effective_tolerance(tolerance, precision), ranges)
+    return report
+
+
+def parity_tokenizer(exported):
+    """The exported tokenizer.json, read as the runtime will read it (or the tokenizer object given)."""
     tokenizer = getattr(exported, "tokenizer", None)
     if tokenizer is not None and not hasattr(tokenizer, "encode_batch"):
         from clon.runtime.text import load_tokenizer
 
-        tokenizer = load_tokenizer(tokenizer)  # the exported tokenizer.json, as the runtime will read it
-    report, ranges = {}, {}
-    if "sam3_vision" in graphs:
-        r, g = sam3_parity(sam3, graphs, tokenizer, phrases, session_options)
-        report.update(r)
-        ranges.update(g)
-    if "dinov3" in graphs:
-        r, g = dinov3_parity(dinov3, graphs["dinov3"], session_options=session_options)
-        report.update(r)
-        ranges.update(g)
-    check(report, effective_tolerance(tolerance, precision), ranges)
-    return report
+        tokenizer = load_tokenizer(tokenizer)
+    return tokenizer
+
+
+def run_parity(sam3, dinov3, exported, tolerance: float = 1e-4, precision: str | None = None,
+               session_options=None, phrases=PARITY_PHRASES) -> dict:
+    """Parity of every graph in ``exported`` (``ExportedGraphs`` or {name: path}) with both models in hand;
+    ``clon export`` computes the cases and frees each model before ``check_graphs`` instead."""
+    precision = precision or getattr(exported, "precision", "fp32")
+    graphs = exported.graphs if hasattr(exported, "graphs") else dict(exported)
+    cases = sam3_cases(sam3, parity_tokenizer(exported), phrases) if "sam3_vision" in graphs else []
+    cases += dinov3_cases(dinov3) if "dinov3" in graphs else []
+    return check_graphs(cases, graphs, tolerance, precision, session_options)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gc
 import sys
 import tempfile
 import time
@@ -52,10 +51,10 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
     before the next (full size, peak RSS 17.7 -> 8.8 GB: benchmarks/results/cpu_full/export_rss*.json)."""
     from clon.export.descriptors import get_descriptor
     from clon.export.dinov3_onnx import dinov3_preprocessing
-    from clon.export.models import get_sam3
+    from clon.export.models import free_model, get_sam3
     from clon.export.graphs import export_descriptor_graph, export_sam3_graphs
     from clon.export.pack import pack_bundle
-    from clon.export.parity import run_parity
+    from clon.export.parity import check_graphs, dinov3_cases, parity_tokenizer, sam3_cases
     from clon.export.sam3_onnx import sam3_preprocessing
 
     t0 = _step(f"reading object set {object_set_dir}")
@@ -75,12 +74,13 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
               f"{' (RANDOM weights)' if dinov3.info['random_weights'] else ' (real weights)'}")
         _step(f"exporting the descriptor graph ({opts.precision}) to {graph_dir}")
         described = export_descriptor_graph(dinov3, graph_dir, precision=opts.precision)
+        cases = dinov3_cases(dinov3) if check else []
+        descriptor_info, descriptor_prep = dinov3.info, dinov3_preprocessing(dinov3)
+        free_model(dinov3, "graph")  # the torch module holds the model: freed before its graph's session and SAM 3
         if check:
             _step("parity of the descriptor graph: onnxruntime vs torch on the same inputs")
-            parity.update(run_parity(None, dinov3, described, tolerance=opts.parity_tolerance, precision=opts.precision))
-        descriptor_info, descriptor_prep = dinov3.info, dinov3_preprocessing(dinov3)
-        dinov3.graph = None  # the torch module holds the model: freed here, before SAM 3 is loaded
-        gc.collect()
+            parity.update(check_graphs(cases, described.graphs, opts.parity_tolerance, opts.precision))
+        del cases
 
         sam3 = get_sam3(opts.sam3, opts.random, opts.seed)
         t = _step(f"exporting the SAM 3 graphs ({opts.precision}) to {graph_dir}")
@@ -88,13 +88,15 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
                                       attn_chunk=opts.attn_chunk)
         _step(f"exported {', '.join(exported.graphs)} in {time.perf_counter() - t:.1f} s")
         if check:
-            t = _step("parity of the SAM 3 graphs: onnxruntime vs transformers on the same inputs")
-            parity.update(run_parity(sam3, None, exported, tolerance=opts.parity_tolerance, precision=opts.precision))
+            t = _step("parity of the SAM 3 graphs: transformers' outputs, then each onnxruntime graph on the same inputs")
+        cases = sam3_cases(sam3, parity_tokenizer(exported)) if check else []
+        sam3_info, sam3_prep = sam3.info, sam3_preprocessing(sam3.model)
+        free_model(sam3)  # before the graphs' sessions
+        if check:
+            parity.update(check_graphs(cases, exported.graphs, opts.parity_tolerance, opts.precision))
             worst = max((e for g in parity.values() for e in g.values()), default=0.0)
             _step(f"parity ok (max abs err {worst:.2e}) in {time.perf_counter() - t:.1f} s")
-        sam3_info, sam3_prep = sam3.info, sam3_preprocessing(sam3.model)
-        sam3.model = None
-        gc.collect()
+        del cases
 
         t = _step("precomputing prompt embeddings, template descriptors, cue weights; writing bundle")
         path = pack_bundle(

@@ -261,7 +261,26 @@ def export_graph(module, args, path: Path, input_names, output_names, dynamic_sh
             onnx.save(m, str(tmp))
             data_tmp.replace(path.with_name(path.name + ".data"))
     tmp.replace(path)
+    forget_rewriter_graphs()
     return path
+
+
+def forget_rewriter_graphs() -> None:
+    """Drop the graph that onnxscript's rewrite rules last matched.
+
+    Each module-level rule's ``SimplePatternMatcher`` keeps ``_graph``, ``_tracer`` and ``_match`` after it ran
+    (``onnxscript/rewriter/_matcher.py``). That graph's values wrap the exported module's parameters, which
+    are views of the checkpoint file that ``from_pretrained`` maps as one piece: one kept parameter kept all
+    of SAM 3 resident after the model was freed (3 GB at full size, measured)."""
+    import gc
+
+    from onnxscript.rewriter._matcher import PatternMatcher
+
+    for obj in gc.get_objects():
+        if issubclass(type(obj), PatternMatcher):  # each match sets these again before use
+            for attr in ("_graph", "_tracer", "_match"):
+                vars(obj).pop(attr, None)
+            obj._current_node = None
 
 
 def _all_tensors(model):

@@ -4,21 +4,10 @@ ONNX graphs -> parity -> precomputation -> one bundle that `clon bundle inspect`
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
 from clon.cli import main
-
-
-@pytest.fixture(scope="module")
-def cube_set(tmp_path_factory):
-    import pybullet_data
-
-    out = tmp_path_factory.mktemp("cube_set") / "objects"
-    cube = Path(pybullet_data.getDataPath()) / "cube.obj"  # a 2 m cube in the wheel; call it cm -> 20 mm
-    assert main(["onboard", str(cube), "--units", "cm", "--names", "cube", "--out", str(out), "--no-previews"]) == 0
-    return out
 
 
 def test_export_random_tiny_writes_a_checked_bundle(cube_set, tmp_path, capsys):

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
 
     rec: dict = {"variant": args.variant, "object_set": args.object_set, "out": args.out}
     orig_convert, orig_qd = graphs.convert_graph, oq.quantize_dynamic
-    orig_gate, orig_parity = quantize.precision_gate, parity.run_parity
+    orig_gate, orig_parity = quantize.precision_gate, parity.check_graphs
 
     def qd_perchannel(src, dst, **kw):
         m = onnx.load(str(src), load_external_data=False)
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
             rec["parity_refusal"] = f"{type(exc).__name__}: {exc}"
             return {}
 
-    graphs.convert_graph, quantize.precision_gate, parity.run_parity = convert, gate, run_par
+    graphs.convert_graph, quantize.precision_gate, parity.check_graphs = convert, gate, run_par
     t = time.perf_counter()
     export_bundle(args.object_set, args.out, ExportOptions(descriptor="mobilenetv2-imagenet", random="tiny",
                                                             precision="int8"))
