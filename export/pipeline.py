@@ -47,8 +47,9 @@ def _step(msg: str) -> float:
 
 def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: ExportOptions) -> Path:
     """One model in memory at a time: the descriptor is loaded, exported, checked and released before
-    SAM 3 is loaded; parity runs sdpa and 2 prompts at a time, and each graph's session is released
-    before the next (full size, peak RSS 17.7 -> 8.8 GB: benchmarks/results/cpu_full/export_rss*.json)."""
+    SAM 3 is loaded. Parity computes transformers' outputs (sdpa, 2 prompts at a time), frees the model,
+    then runs the graphs one session at a time (full size, peak RSS 17.7 -> 8.8 -> 5.7 GB:
+    benchmarks/results/cpu_full/export_rss*.json)."""
     from clon.export.descriptors import get_descriptor
     from clon.export.dinov3_onnx import dinov3_preprocessing
     from clon.export.models import free_model, get_sam3
