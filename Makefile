@@ -1,11 +1,14 @@
 # One command sets up and runs the demo, one sets up and runs the tests. Both create ./.venv.
+#   make demo              the demo into ./demo; run it again to re-run it there (unchanged objects and bundles are reused)
+#   make demo DEMO=dir     the demo into dir/ instead
+#   make clean-demo        remove the demo's folder ($(DEMO)); make clean also removes ./.venv
 PY      ?= python3
 VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.clon-installed
 DEMO    ?= demo
 
-.PHONY: setup test demo clean
+.PHONY: setup test demo clean clean-demo
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -25,5 +28,10 @@ test: setup
 demo: setup
 	$(BIN)/python -m clon demo --out $(DEMO)
 
-clean:
-	rm -rf $(VENV) $(DEMO) .pytest_cache
+clean-demo:   # only a folder the demo wrote: its .clon-demo marker (or an older demo's detections.meta.json)
+	@if [ -e "$(DEMO)" ] && [ ! -f "$(DEMO)/.clon-demo" ] && [ ! -f "$(DEMO)/detections.meta.json" ]; then \
+		echo "make clean-demo: $(DEMO) was not written by clon demo (no .clon-demo file): not removed" >&2; exit 2; fi
+	rm -rf $(DEMO)
+
+clean: clean-demo
+	rm -rf $(VENV) .pytest_cache

@@ -23,6 +23,7 @@ Dataset layout (``SPLIT`` is e.g. ``test`` or ``test_primesense``)::
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,9 +31,13 @@ from typing import Any
 
 import numpy as np
 
+from clon import decode_check
 from clon.errors import ClonError
 
 IGNORE_VISIB_FRACT = 0.1  # BOP: GT with a visible fraction below this is ignored in AP
+# instances of one object in one image a targets file may ask for: far above what a bin-picking image
+# holds, so only a corrupt or hostile file reaches it
+MAX_INST_COUNT = 1000
 IMAGE_DIRS = ("rgb", "gray")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 DEPTH_EXTS = (".png", ".tif")
@@ -127,6 +132,15 @@ def _box(path: Path, where: str, value: Any) -> list[int]:
     return [int(round(v)) for v in _floats(path, where, value, 4)]
 
 
+def _is_number(v: Any) -> bool:
+    """A JSON number (not a bool, not a string holding digits), finite."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 # ----------------------------------------------------------------------------------------------------
 # Parsing of the per-scene files (pure: dict in, records out)
 # ----------------------------------------------------------------------------------------------------
@@ -140,9 +154,10 @@ def parse_scene_camera(raw: Any, path: Path) -> dict[int, CameraInfo]:
         im_id = _int_key(path, key)
         where = f"image {im_id}"
         K = _floats(path, f"{where}: cam_K", _field(path, where, e, "cam_K"), 9).reshape(3, 3)
-        depth_scale = float(e.get("depth_scale", 1.0)) if isinstance(e, dict) else 1.0
-        if not depth_scale > 0:
-            raise BopFormatError(f"{path}: {where}: depth_scale: expected > 0, got {depth_scale}")
+        depth_scale = e.get("depth_scale", 1.0)
+        if not _is_number(depth_scale) or not depth_scale > 0:
+            raise BopFormatError(f"{path}: {where}: depth_scale: expected a positive finite number, got {depth_scale!r:.40}")
+        depth_scale = float(depth_scale)
         R = t = None
         if "cam_R_w2c" in e and "cam_t_w2c" in e:
             R = _floats(path, f"{where}: cam_R_w2c", e["cam_R_w2c"], 9).reshape(3, 3)
@@ -189,7 +204,10 @@ def parse_scene_gt(raw: Any, path: Path, raw_info: Any = None, info_path: Path |
                 rec.visib_fract = float(vf)
                 for name in ("px_count_all", "px_count_valid", "px_count_visib"):
                     if name in inf:
-                        setattr(rec, name, int(inf[name]))
+                        v = inf[name]
+                        if not _is_number(v) or v < 0 or v != int(v):
+                            raise BopFormatError(f"{info_path}: {iw}: {name}: expected a non-negative integer, got {v!r:.40}")
+                        setattr(rec, name, int(v))
             recs.append(rec)
         out[im_id] = recs
     return out
@@ -208,7 +226,12 @@ def parse_targets(raw: Any, path: Path) -> list[Target]:
                 raise BopFormatError(f"{path}: {where}: {name}: expected an integer, got {v!r}")
             vals[name] = v
         obj_id = t.get("obj_id")
+        if obj_id is not None and not _is_int(obj_id):
+            raise BopFormatError(f"{path}: {where}: obj_id: expected an integer, got {obj_id!r:.40}")
         inst_count = t.get("inst_count")
+        if inst_count is not None and not (_is_int(inst_count) and 1 <= inst_count <= MAX_INST_COUNT):
+            raise BopFormatError(f"{path}: {where}: inst_count: expected an integer from 1 to {MAX_INST_COUNT}, "
+                                 f"got {inst_count!r:.40}")
         out.append(Target(vals["scene_id"], vals["im_id"], obj_id, inst_count))
     return out
 
@@ -244,6 +267,7 @@ class BopDataset:
         self.name = self.root.name
         self._cam: dict[int, dict[int, CameraInfo]] = {}
         self._gt: dict[int, dict[int, list[GtInstance]]] = {}
+        self._hw: dict[tuple[int, int], tuple[int, int]] = {}
 
     # -- dataset-level files -------------------------------------------------------------------------
     def models_info(self) -> dict[int, dict]:
@@ -341,14 +365,21 @@ class BopDataset:
         sub = "mask_visib" if visib else "mask"
         return self.scene_dir(scene_id) / sub / f"{im_id:06d}_{gt_idx:06d}.png"
 
+    def image_hw(self, scene_id: int, im_id: int) -> tuple[int, int]:
+        """(height, width) of the image, from its file's header (nothing decoded): what its depth map and
+        masks must match."""
+        key = (scene_id, im_id)
+        if key not in self._hw:
+            self._hw[key] = decode_check.image_file_size(self.rgb_path(scene_id, im_id), BopFormatError)
+        return self._hw[key]
+
     def load_rgb(self, scene_id: int, im_id: int) -> np.ndarray:
         """uint8 [H,W,3] RGB (gray images are replicated to 3 channels)."""
         import cv2
 
         p = self.rgb_path(scene_id, im_id)
-        im = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if im is None:
-            raise BopFormatError(f"{p}: cannot be decoded as an image")
+        im = decode_check.read_image_file(p, cv2.IMREAD_UNCHANGED, BopFormatError)
+        self._hw[(scene_id, im_id)] = im.shape[:2]
         if im.dtype != np.uint8:  # e.g. 16-bit gray tif
             im = np.clip(im.astype(np.float32) / max(1.0, float(np.iinfo(im.dtype).max) / 255.0), 0, 255).astype(np.uint8)
         if im.ndim == 2:
@@ -356,25 +387,35 @@ class BopDataset:
         return np.ascontiguousarray(im[:, :, 2::-1])
 
     def load_depth_mm(self, scene_id: int, im_id: int) -> np.ndarray:
-        """float32 [H,W] depth in mm (raw * depth_scale); 0 = no measurement."""
+        """float32 [H,W] depth in mm (raw * depth_scale); 0 = no measurement. Size and channels are checked
+        from the file's header against the image before it is decoded."""
         import cv2
 
         p = self.depth_path(scene_id, im_id)
-        raw = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH)
-        if raw is None:
-            raise BopFormatError(f"{p}: cannot be decoded as a depth image")
+        raw = decode_check.read_image_file(p, cv2.IMREAD_UNCHANGED, BopFormatError, channels=(1, 1), max_bits=32,
+                                           hw=self.image_hw(scene_id, im_id), what="depth")
+        if raw.ndim != 2 or raw.dtype == np.uint8:
+            raise BopFormatError(f"{p}: depth image decodes to {raw.dtype} {list(raw.shape)}; expected a single-channel "
+                                 "uint16 map (BOP: depth * depth_scale = mm)")
         return raw.astype(np.float32) * np.float32(self.cam(scene_id, im_id).depth_scale)
 
     def load_mask(self, scene_id: int, im_id: int, gt_idx: int, visib: bool = True) -> np.ndarray:
-        import cv2
+        """bool [H,W] GT mask (file pixels > 127), of the image's size."""
+        return read_mask(self.mask_path(scene_id, im_id, gt_idx, visib), self.image_hw(scene_id, im_id))
 
-        p = self.mask_path(scene_id, im_id, gt_idx, visib)
-        if not p.is_file():
-            raise BopFormatError(f"{p}: mask file not found")
-        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if m is None:
-            raise BopFormatError(f"{p}: cannot be decoded as a mask image")
-        return m > 127
+
+def read_mask(path: Path, hw: tuple[int, int]) -> np.ndarray:
+    """A BOP mask PNG (0/255) of an image of size ``hw`` as bool [H,W]; its size is checked from the
+    header before it is decoded."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: mask file not found")
+    m = decode_check.read_image_file(path, cv2.IMREAD_GRAYSCALE, BopFormatError, hw=hw, what="mask")
+    if m.shape != tuple(hw):
+        raise BopFormatError(f"{path}: mask decodes to {m.shape[1]}x{m.shape[0]} px but the image is {hw[1]}x{hw[0]} px")
+    return m > 127
 
 
 # ----------------------------------------------------------------------------------------------------

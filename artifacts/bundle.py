@@ -15,7 +15,10 @@ backslashes or duplicates); every member must be stored, so no member decompress
 file holds; the manifest is size-capped and validated field by field; array shapes are checked against
 the manifest from the safetensors header before any array is read. Every member is checked against its
 sha256 before first use. Graphs are extracted to a content-addressed cache (``<cache>/<sha256>/``: the
-folder comes from the member's hash, never from its name) and re-hashed every time a bundle is opened.
+folder comes from the member's hash, never from its name) and re-hashed every time a bundle is opened;
+a part file left there by a killed extraction is removed on the next open. JSON (manifest, safetensors
+header) is read strictly: a key given twice is refused, and every reader's failure, native ones
+included, is a BundleError.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import stat
 import struct
@@ -35,14 +39,17 @@ import numpy as np
 
 from clon.artifacts.manifest import (
     ARRAYS, MANIFEST, MAX_MANIFEST_BYTES, TEXT_LEN, BundleError, Manifest, Member, check_member_name,
-    parse_manifest,
+    load_json_member, parse_manifest,
 )
-from clon.fileio import atomic_output
+from clon.display import printable
+from clon.errors import funnel_errors
+from clon.fileio import PROCESS_START, atomic_output, process_start_time
 
 __all__ = ["Bundle", "BundleError", "read_bundle", "write_bundle", "default_cache_dir", "clear_cache", "summary"]
 
 _CHUNK = 1 << 22
 _MAX_ARRAYS_HEADER = 1 << 20  # safetensors JSON header: a few KB for a bundle
+_MAX_DIM = 1 << 40  # no array axis of a bundle comes near this; bounds what a crafted header can claim
 
 
 def default_cache_dir() -> Path:
@@ -78,6 +85,7 @@ def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, P
             tmp_arrays = tmp.with_name(tmp.name + ".arrays")
             try:
                 save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp_arrays))
+                _check_written_arrays(tmp_arrays, manifest, str(path))
                 sources = {ARRAYS: tmp_arrays, **{k: Path(v) for k, v in files.items()}}
                 with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
                     for name, src in sources.items():
@@ -100,6 +108,13 @@ def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, P
     return path
 
 
+def _check_written_arrays(arrays_file: Path, manifest: Manifest, where: str) -> None:
+    """The reader's header checks on the arrays just written: the writer never writes what the reader refuses."""
+    with open(arrays_file, "rb") as f:
+        raw = f.read(_header_length(f.read(8), arrays_file.stat().st_size, where))
+    check_array_header(_parse_array_header(raw, where), manifest, where)
+
+
 def _json_default(obj):
     if isinstance(obj, np.generic):
         return obj.item()
@@ -115,25 +130,32 @@ def _json_default(obj):
 # ----------------------------------------------------------------------------------------------------
 
 
-def array_header(data: bytes, where: str) -> dict[str, dict]:
-    """The safetensors header ({name: {dtype, shape, data_offsets}}) of an in-memory file, checked."""
-    if len(data) < 8:
-        raise BundleError(f"{where}: {ARRAYS} is truncated ({len(data)} bytes)")
-    (n,) = struct.unpack("<Q", data[:8])
-    if n > _MAX_ARRAYS_HEADER or 8 + n > len(data):
+def _header_length(prefix: bytes, size: int, where: str) -> int:
+    """The JSON header length from the first 8 bytes of a safetensors file of ``size`` bytes, bounded."""
+    if size < 8 or len(prefix) < 8:
+        raise BundleError(f"{where}: {ARRAYS} is truncated ({size} bytes)")
+    (n,) = struct.unpack("<Q", prefix[:8])
+    if n > _MAX_ARRAYS_HEADER or 8 + n > size:
         raise BundleError(f"{where}: {ARRAYS} header of {n} bytes is larger than its limit or the file")
-    try:
-        header = json.loads(data[8 : 8 + n].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{where}: {ARRAYS} header is not valid JSON ({exc})") from None
+    return n
+
+
+def _parse_array_header(raw: bytes, where: str) -> dict[str, dict]:
+    header = load_json_member(raw, where, f"{ARRAYS} header")
     if not isinstance(header, dict):
         raise BundleError(f"{where}: {ARRAYS} header must be a JSON object")
     header.pop("__metadata__", None)
     for k, v in header.items():
         if not (isinstance(v, dict) and isinstance(v.get("shape"), list) and isinstance(v.get("dtype"), str)
-                and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in v["shape"])):
-            raise BundleError(f"{where}: {ARRAYS} entry {k!r} needs a dtype and a shape of non-negative integers")
+                and all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= _MAX_DIM for d in v["shape"])):
+            raise BundleError(f"{where}: {ARRAYS} entry {k!r} needs a dtype and a shape of integers in [0, {_MAX_DIM}]")
     return header
+
+
+def array_header(data: bytes, where: str) -> dict[str, dict]:
+    """The safetensors header ({name: {dtype, shape, data_offsets}}) of an in-memory file, checked."""
+    n = _header_length(data[:8], len(data), where)
+    return _parse_array_header(data[8 : 8 + n], where)
 
 
 # name -> (allowed safetensors dtypes, shape spec); spec letters: C objects, V views, P prompts, L text
@@ -159,6 +181,9 @@ def check_array_header(header: dict, manifest: Manifest, where: str) -> None:
     if missing:
         raise BundleError(f"{where}: {ARRAYS} lacks {', '.join(missing)}")
     cls_shape = header["template_cls"]["shape"]
+    if len(cls_shape) == 3 and cls_shape[1] < 1:
+        raise BundleError(f"{where}: array 'template_cls' has shape {cls_shape}: 0 template views per object, "
+                          "expected at least 1 (re-onboard the objects)")
     dims = {"C": len(manifest.objects), "P": len(manifest.prompts), "L": TEXT_LEN, "N": manifest.descriptor.grid ** 2,
             "V": cls_shape[1] if len(cls_shape) == 3 else -1}
     for name in need:
@@ -166,7 +191,7 @@ def check_array_header(header: dict, manifest: Manifest, where: str) -> None:
         dtype, shape = header[name]["dtype"], header[name]["shape"]
         want = [d if isinstance(d, int) else dims.get(d, "*") for d in spec]
         ok = len(shape) == len(spec) and all(w == "*" or s == w for s, w in zip(shape, want))
-        if name in ("template_cls", "template_patches", "model_points_mm") and ok:
+        if name in ("template_cls", "template_patches", "model_points_mm", "prompt_features") and ok:
             ok = shape[-1 if name != "model_points_mm" else 1] >= 1
         if not ok:
             raise BundleError(f"{where}: array {name!r} has shape {shape}, expected {['any' if w == '*' else w for w in want]} "
@@ -176,6 +201,63 @@ def check_array_header(header: dict, manifest: Manifest, where: str) -> None:
     d_cls, d_patch = header["template_cls"]["shape"][-1], header["template_patches"]["shape"][-1]
     if d_cls != d_patch:
         raise BundleError(f"{where}: template_cls has {d_cls} channels but template_patches {d_patch}")
+    if d_cls != manifest.descriptor_model.dim:
+        raise BundleError(f"{where}: template descriptors (template_cls) have {d_cls} channels, manifest field "
+                          f"'descriptor.dim' says the descriptor graph gives {manifest.descriptor_model.dim}")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Extraction leftovers: ``<cache>/<sha>/.NAME.PID.ID.part`` of a writer killed mid-copy
+# ----------------------------------------------------------------------------------------------------
+
+_PART = re.compile(r"^\..+\.(?P<pid>[0-9]{1,10})\.[0-9]{1,20}\.part$")
+
+
+def _writer_alive(pid: int, mtime: float) -> bool:
+    """Whether process ``pid`` may still be writing a part file last written at ``mtime``: it exists and
+    started before that write (a later process that got the PID again, e.g. PID 1 of every container
+    run, is not its writer). Unknown start time counts as alive."""
+    if pid <= 0:
+        return False  # kill(0) would address our own process group
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # exists, owned by another user
+    except (OSError, OverflowError):  # OverflowError: beyond pid_t, no such process
+        return False
+    start = process_start_time(pid)
+    return start is None or start <= mtime + 1.0  # /proc start times have 1 s resolution
+
+
+def remove_stale_parts(cache_dir: Path) -> list[Path]:
+    """Delete extraction part files in ``cache_dir``'s graph folders whose writer is gone and that were
+    last written before this process started (the ``clon.fileio.remove_stale_temps`` rule), so a
+    live writer's file is never touched. A killed extraction would otherwise keep gigabytes forever."""
+    removed: list[Path] = []
+    try:
+        folders = [e.path for e in os.scandir(cache_dir) if e.is_dir(follow_symlinks=False)]
+    except OSError:
+        return removed
+    for folder in folders:
+        try:
+            entries = list(os.scandir(folder))
+        except OSError:
+            continue
+        for e in entries:
+            m = _PART.match(e.name)
+            if m is None:
+                continue
+            try:
+                st = e.stat(follow_symlinks=False)
+                if (stat.S_ISREG(st.st_mode) and st.st_mtime < PROCESS_START
+                        and not _writer_alive(int(m["pid"]), st.st_mtime)):
+                    os.unlink(e.path)
+                    removed.append(Path(e.path))
+            except OSError:
+                pass  # gone already (its writer finished or another cleaner was first), or not ours
+    return removed
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -194,6 +276,8 @@ class Bundle:
     raw_manifest: dict = field(default_factory=dict, repr=False)
     _arrays: dict | None = field(default=None, repr=False)
     _verified: dict = field(default_factory=dict, repr=False)
+    _shapes: dict | None = field(default=None, repr=False)
+    _cache_cleaned: bool = field(default=False, repr=False)
 
     @property
     def random_weights(self) -> bool:
@@ -214,11 +298,9 @@ class Bundle:
     def member_bytes(self, name: str) -> bytes:
         """Read a member into memory and verify its checksum (for small members)."""
         meta = self._require(name)
-        try:
+        with funnel_errors(f"{self.path}: member {name!r} cannot be read", BundleError):  # zipfile raises many types
             with zipfile.ZipFile(self.path) as zf:
                 data = zf.read(name)
-        except Exception as exc:  # zipfile raises many types on damaged files
-            raise BundleError(f"{self.path}: member {name!r} cannot be read ({type(exc).__name__}: {exc})") from exc
         if len(data) != meta.size or hashlib.sha256(data).hexdigest() != meta.sha256:
             raise BundleError(f"{self.path}: member {name!r} fails its sha256 check (tampered or damaged)")
         return data
@@ -233,28 +315,38 @@ class Bundle:
                               "set CLON_CACHE to a writable folder") from None
         if not os.access(self.cache_dir, os.W_OK | os.X_OK):
             raise BundleError(f"bundle cache {self.cache_dir} is not writable; set CLON_CACHE to a writable folder")
+        if not self._cache_cleaned:
+            remove_stale_parts(self.cache_dir)
+            self._cache_cleaned = True
         return self.cache_dir
 
     def _extract(self, name: str, dest: Path) -> None:
         meta = self.members[name]
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(f".{dest.name}.{os.getpid()}.{id(self)}.part")
+        tmp = dest.with_name(f".{dest.name}.{os.getpid()}.{id(self)}.part")  # the name remove_stale_parts reads
         h = hashlib.sha256()
+        done = False
         try:
-            with zipfile.ZipFile(self.path) as zf, zf.open(name) as fin, open(tmp, "wb") as fout:
-                for chunk in iter(lambda: fin.read(_CHUNK), b""):
-                    h.update(chunk)
-                    fout.write(chunk)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise BundleError(f"{self.path}: cannot extract member {name!r} to {dest.parent}: {exc.strerror or exc}") from exc
-        except Exception as exc:
-            tmp.unlink(missing_ok=True)
-            raise BundleError(f"{self.path}: member {name!r} cannot be read ({type(exc).__name__}: {exc})") from exc
-        if h.hexdigest() != meta.sha256:
-            tmp.unlink(missing_ok=True)
-            raise BundleError(f"{self.path}: member {name!r} fails its sha256 check (tampered or damaged)")
-        os.replace(tmp, dest)
+            with funnel_errors(f"{self.path}: member {name!r} cannot be read", BundleError):
+                try:
+                    with zipfile.ZipFile(self.path) as zf, zf.open(name) as fin, open(tmp, "wb") as fout:
+                        for chunk in iter(lambda: fin.read(_CHUNK), b""):
+                            h.update(chunk)
+                            fout.write(chunk)
+                except OSError as exc:
+                    raise BundleError(f"{self.path}: cannot extract member {name!r} to {dest.parent}: "
+                                      f"{exc.strerror or exc}") from exc
+            if h.hexdigest() != meta.sha256:
+                raise BundleError(f"{self.path}: member {name!r} fails its sha256 check (tampered or damaged)")
+            try:
+                os.replace(tmp, dest)
+            except OSError as exc:
+                raise BundleError(f"{self.path}: cannot extract member {name!r} to {dest.parent}: "
+                                  f"{exc.strerror or exc}") from exc
+            done = True
+        finally:
+            if not done:  # any failure, Ctrl-C included: only a killed process leaves a part file
+                tmp.unlink(missing_ok=True)
 
     def _cached(self, name: str, folder_sha: str, verify: bool = False) -> Path:
         """``name``'s file in the content-addressed folder ``<cache>/<folder_sha>/``; extracted if absent,
@@ -302,15 +394,30 @@ class Bundle:
 
             data = self.member_bytes(ARRAYS)
             check_array_header(array_header(data, str(self.path)), self.manifest, str(self.path))
-            try:
-                arrays = load(data)
-            except Exception as exc:
-                raise BundleError(f"{self.path}: {ARRAYS} is not a valid safetensors file ({exc})") from exc
+            with funnel_errors(f"{self.path}: {ARRAYS} is not a valid safetensors file", BundleError):
+                arrays = load(data)  # Rust reader: a panic there is a BaseException
             for k, a in arrays.items():
                 if a.dtype.kind == "f" and not np.isfinite(a).all():
                     raise BundleError(f"{self.path}: array {k!r} holds NaN or infinite values")
             self._arrays = arrays
         return self._arrays
+
+    def array_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Shapes of the arrays from the safetensors header alone, checked against the manifest: what the
+        graph checks need, without reading hundreds of MB of template descriptors. The member's sha256
+        is verified when the arrays themselves are read (``arrays``)."""
+        if self._arrays is not None:
+            return {k: tuple(v.shape) for k, v in self._arrays.items()}
+        if self._shapes is None:
+            where = str(self.path)
+            size = self._require(ARRAYS).size
+            with funnel_errors(f"{where}: member {ARRAYS!r} cannot be read", BundleError):
+                with zipfile.ZipFile(self.path) as zf, zf.open(ARRAYS) as f:
+                    raw = f.read(_header_length(f.read(8), size, where))
+            header = _parse_array_header(raw, where)
+            check_array_header(header, self.manifest, where)
+            self._shapes = {k: tuple(v["shape"]) for k, v in header.items()}
+        return self._shapes
 
     def verify_all(self) -> None:
         """Hash every member and every cached extraction now (``clon bundle inspect --verify``)."""
@@ -326,6 +433,11 @@ class Bundle:
 
 
 def _read_manifest_bytes(path: Path) -> tuple[bytes, dict[str, zipfile.ZipInfo]]:
+    with funnel_errors(f"{path}: damaged bundle", BundleError):  # bad central directory, offsets, CRCs ...
+        return _zip_manifest(path)
+
+
+def _zip_manifest(path: Path) -> tuple[bytes, dict[str, zipfile.ZipInfo]]:
     try:
         with zipfile.ZipFile(path) as zf:
             infos = zf.infolist()
@@ -344,12 +456,8 @@ def _read_manifest_bytes(path: Path) -> tuple[bytes, dict[str, zipfile.ZipInfo]]
             if info.file_size > MAX_MANIFEST_BYTES:
                 raise BundleError(f"{path}: {MANIFEST} of {info.file_size} bytes exceeds the limit of {MAX_MANIFEST_BYTES}")
             raw = zf.read(MANIFEST)
-    except BundleError:
-        raise
     except zipfile.BadZipFile as exc:
         raise BundleError(f"{path}: not a zip file or truncated ({exc})") from exc
-    except Exception as exc:  # damaged central directory, bad offsets, CRC errors ...
-        raise BundleError(f"{path}: damaged bundle ({type(exc).__name__}: {exc})") from exc
     return raw, by_name
 
 
@@ -360,10 +468,7 @@ def read_bundle(path: str | os.PathLike, cache_dir: str | os.PathLike | None = N
     if not path.is_file():
         raise BundleError(f"bundle {path} does not exist or is not a file")
     raw, infos = _read_manifest_bytes(path)
-    try:
-        obj = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise BundleError(f"{path}: {MANIFEST} is not valid JSON ({exc})") from None
+    obj = load_json_member(raw, str(path), MANIFEST)
     manifest = parse_manifest(obj, str(path))
     for name, meta in manifest.members.items():
         info = infos.get(name)
@@ -387,24 +492,24 @@ def clear_cache(bundle: Bundle) -> None:
 
 def summary(bundle: Bundle) -> str:
     """Human-readable manifest summary for ``clon bundle inspect``."""
-    m = bundle.manifest
-    lines = [f"bundle {bundle.path} (schema {m.schema}, clon {m.clon_version}, created {m.created})"]
+    m, q = bundle.manifest, printable  # every text from the file is escaped: it could redraw the warning
+    lines = [f"bundle {q(bundle.path, 1000)} (schema {m.schema}, clon {q(m.clon_version)}, created {q(m.created)})"]
     if bundle.random_weights:
         lines.append("WARNING: built from RANDOM weights - detections mean nothing, timings are real")
     for key, info in m.models.items():
-        lines.append(f"  model {key}: {info.get('source', '?')}{' (random weights)' if info.get('random_weights') else ''}")
+        lines.append(f"  model {q(key)}: {q(info.get('source', '?'))}{' (random weights)' if info.get('random_weights') else ''}")
     lines.append(f"  precision: {m.precision}")
     lines.append(f"  objects: {len(m.objects)}  prompts: {len(m.prompts)}")
     for o in m.objects:
-        ph = [p.text for p in m.prompts if p.obj_id == o.obj_id]
-        lines.append(f"    {o.obj_id:>4} {o.name}: {'; '.join(ph)}")
-    lines.append(f"    generic: {'; '.join(p.text for p in m.prompts if p.obj_id < 0)}")
+        ph = [q(p.text) for p in m.prompts if p.obj_id == o.obj_id]
+        lines.append(f"    {o.obj_id:>4} {q(o.name)}: {'; '.join(ph)}")
+    lines.append(f"    generic: {'; '.join(q(p.text) for p in m.prompts if p.obj_id < 0)}")
     c = m.cues
     lines.append(f"  cues: s_dis={c.s_dis:.3f} e_app={c.e_app:.3f} g_dis={c.g_dis:.3f} -> "
                  f"w_sem={c.w_sem:.3f} w_app={c.w_app:.3f} w_geo={c.w_geo:.3f}")
     for g, outs in m.parity.items():
         worst = max(outs.values()) if outs else float("nan")
-        lines.append(f"  parity {g}: max abs err {worst:.2e} over {len(outs)} outputs")
+        lines.append(f"  parity {q(g)}: max abs err {worst:.2e} over {len(outs)} outputs")
     total = sum(v.size for v in bundle.members.values())
     lines.append(f"  members: {len(bundle.members)} ({total / 1e6:.1f} MB)")
     for name, meta in sorted(bundle.members.items()):

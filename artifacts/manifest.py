@@ -14,7 +14,9 @@ import re
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from clon.errors import ClonError
+from clon.display import printable
+from clon.errors import ClonError, funnel_errors
+from clon.fileio import loads_json_strict
 
 GENERIC_OBJECT_ID = -1  # prompts of T_gen belong to no object
 BUNDLE_SCHEMA = 3  # 3: the descriptor backbone block; 2: graph signatures, content-addressed cache (older: re-export)
@@ -236,7 +238,10 @@ class _Fields:
         self.where = where
 
     def fail(self, path: str, expected: str, got) -> BundleError:
-        shown = repr(got)
+        try:
+            shown = repr(got)  # repr escapes control characters of a crafted name
+        except ValueError:  # an int past Python's int->str digit limit
+            shown = f"an integer of about {int(got.bit_length() * 0.30103)} digits"
         if len(shown) > 80:
             shown = shown[:77] + "..."
         return BundleError(f"{self.where}: manifest field '{path}': expected {expected}, got {shown}")
@@ -261,9 +266,21 @@ class _Fields:
 
     def number(self, obj, key, path, lo=-math.inf, hi=math.inf, default=...) -> float:
         v = self.get(obj, key, path, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+        try:
+            x = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
+        except OverflowError:  # JSON integers are unbounded: a 400-digit one has no float
+            x = math.nan
+        if not math.isfinite(x) or not lo <= x <= hi:
             raise self.fail(path, f"a finite number in [{lo}, {hi}]", v)
-        return float(v)
+        return x
+
+    def identifier(self, obj, key, path, max_len=200, default=...) -> str:
+        """A name shown on terminals and in reports: no control, format or unassigned characters (an
+        ANSI escape or a bidi override in a name could rewrite what the operator reads)."""
+        v = self.text(obj, key, path, max_len, default)
+        if isinstance(v, str) and printable(v, max_len) != v:
+            raise self.fail(path, "a name without control or format characters", v)
+        return v
 
     def text(self, obj, key, path, max_len=1000, default=...) -> str:
         v = self.get(obj, key, path, default)
@@ -382,7 +399,7 @@ def _parse_objects(f: _Fields, m: dict) -> tuple[ObjectEntry, ...]:
         e_app = o.get("e_app") if isinstance(o, dict) else None
         objects.append(ObjectEntry(
             obj_id=f.integer(o, "obj_id", f"{p}.obj_id", 0, 2**31 - 1),
-            name=f.text(o, "name", f"{p}.name", 200),
+            name=f.identifier(o, "name", f"{p}.name", 200),
             index=f.integer(o, "index", f"{p}.index", 0, len(raw) - 1, i),
             e_app=None if e_app is None else f.number(o, "e_app", f"{p}.e_app", 0, 10),
             memory_source=f.text(o, "memory_source", f"{p}.memory_source", 200, None) if o.get("memory_source") is not None else None,
@@ -422,6 +439,18 @@ def _parse_cues(f: _Fields, m: dict) -> CueRecord:
     return CueRecord(**vals, **w)
 
 
+def _parse_parity(f: _Fields, m: dict) -> dict[str, dict[str, float]]:
+    """{graph: {output: max abs error}} as the exporter's parity check measured it (``clon.export.parity``):
+    finite non-negative numbers, so a reader can format and compare them."""
+    raw = f.get(m, "parity", "parity", {}, kind=dict)
+    parity = {}
+    for g, outs in raw.items():
+        if not isinstance(outs, dict):
+            raise f.fail(f"parity.{g}", "an object of numbers", outs)
+        parity[g] = {o: f.number(outs, o, f"parity.{g}.{o}", 0.0) for o in outs}
+    return parity
+
+
 def parse_members(f: _Fields, m: dict) -> dict[str, Member]:
     raw = f.get(m, "members", "members", kind=dict)
     members = {}
@@ -436,6 +465,13 @@ def parse_members(f: _Fields, m: dict) -> dict[str, Member]:
     if ARRAYS not in members:
         raise BundleError(f"{f.where}: manifest field 'members' lacks {ARRAYS}")
     return members
+
+
+def load_json_member(raw: bytes, where: str, member: str) -> Any:
+    """A JSON member of a bundle: UTF-8, no key given twice (``json`` would keep the last one silently),
+    any parser failure (bad syntax, nesting past the recursion limit, huge integers) a BundleError."""
+    with funnel_errors(f"{where}: {member} is not valid JSON", BundleError):
+        return loads_json_strict(raw.decode("utf-8"))
 
 
 def parse_manifest(m: Any, where: str) -> Manifest:
@@ -465,10 +501,7 @@ def parse_manifest(m: Any, where: str) -> Manifest:
     for k, v in models.items():
         if not isinstance(v, dict):
             raise f.fail(f"models.{k}", "an object", v)
-    parity = f.get(m, "parity", "parity", {}, kind=dict)
-    for g, outs in parity.items():
-        if not isinstance(outs, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in outs.values()):
-            raise f.fail(f"parity.{g}", "an object of numbers", outs)
+    parity = _parse_parity(f, m)
     precision = f.text(m, "precision", "precision", 10, "fp32")
     if precision not in PRECISIONS:
         raise f.fail("precision", " | ".join(PRECISIONS), precision)

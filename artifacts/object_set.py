@@ -38,6 +38,7 @@ reuses objects whose fingerprint matches, deletes hidden leftovers and writes th
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from dataclasses import asdict, dataclass, field
@@ -45,10 +46,12 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.errors import ClonError
-from clon.fileio import write_text_atomic
+from clon.display import printable
+from clon.errors import ClonError, exception_reason, funnel_errors
+from clon.fileio import loads_json_strict, write_text_atomic
 
 OBJECT_SET_SCHEMA = 2  # 2: PNG templates (rgb/, depth/ 16-bit, mask/) + templates.json
+MAX_TEMPLATE_SIDE = 8192  # templates are rendered at 640 x 480; bounds the buffers a crafted templates.json asks for
 READABLE_SCHEMAS = (1, 2)
 N_TEMPLATES = 42
 N_MEMORY_VIEWS = 10
@@ -149,6 +152,13 @@ def object_dir_name(obj_id: int) -> str:
     return f"obj_{int(obj_id):06d}"
 
 
+def _read_json(path: Path):
+    """A JSON file of the set; a key given twice (``json`` keeps the last silently), bad UTF-8 or syntax,
+    nesting past the recursion limit or an unreadable file is an ObjectSetError naming the file."""
+    with funnel_errors(f"{path}: unreadable or malformed JSON", ObjectSetError):
+        return loads_json_strict(path.read_bytes())
+
+
 def _info_to_json(info: ObjectInfo) -> dict:
     return {"obj_id": int(info.obj_id), "name": info.name, "diameter_mm": float(info.diameter_mm),
             "bbox_min_mm": [float(x) for x in info.bbox_min_mm], "bbox_size_mm": [float(x) for x in info.bbox_size_mm]}
@@ -216,11 +226,18 @@ def write_templates(obj_dir: Path, t: Templates) -> float:
 
 
 def _read_png(path: Path, shape: tuple, dtype) -> np.ndarray:
+    """One template PNG, its size and channels checked from the header before it is decoded."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ObjectSetError(f"{path}: missing or not a readable PNG; re-run `clon onboard` on this set")
+    from clon import decode_check
+
+    ch = shape[2] if len(shape) == 3 else 1
+    try:
+        img = decode_check.read_image_file(path, cv2.IMREAD_UNCHANGED, ObjectSetError, channels=(ch, ch), hw=shape[:2],
+                                           what="template")
+    except ObjectSetError as exc:
+        why = str(exc).removeprefix(f"{path}: ")
+        raise ObjectSetError(f"{path}: missing or not a readable PNG ({why}); re-run `clon onboard` on this set") from None
     if img.shape != shape or img.dtype != dtype:
         raise ObjectSetError(f"{path}: expected {np.dtype(dtype).name} {list(shape)}, got {img.dtype.name} {list(img.shape)}")
     return img
@@ -229,16 +246,20 @@ def _read_png(path: Path, shape: tuple, dtype) -> np.ndarray:
 def read_templates(obj_dir: Path) -> Templates:
     """Schema-2 templates of ``obj_dir`` (inverse of :func:`write_templates`; depth in float32 mm)."""
     path = obj_dir / TEMPLATES_JSON
+    meta = _read_json(path)
     try:
-        meta = json.loads(path.read_text())
         V, (W, H) = int(meta["n_views"]), meta["image_size"]
         scale = float(meta["depth_scale"])
         K = np.asarray(meta["cam_K"], np.float64).reshape(3, 3)
         R = np.asarray([e["cam_R_m2c"] for e in meta["views"]], np.float64).reshape(V, 3, 3)
         t = np.asarray([e["cam_t_m2c"] for e in meta["views"]], np.float64).reshape(V, 3)
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise ObjectSetError(f"{path}: unreadable or malformed ({exc!r}); expected n_views, image_size, cam_K, "
-                             "depth_scale, views [{cam_R_m2c, cam_t_m2c}]") from None
+        if not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_TEMPLATE_SIDE for v in (W, H)):
+            raise ValueError(f"image_size {[W, H]!r:.60} is not two integers from 1 to {MAX_TEMPLATE_SIDE}")
+        if not (V >= 1 and math.isfinite(scale) and scale > 0):
+            raise ValueError(f"n_views {V} / depth_scale {scale} out of range")
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError) as exc:
+        raise ObjectSetError(f"{path}: unreadable or malformed ({exception_reason(exc)}); expected n_views, image_size, "
+                             "cam_K, depth_scale, views [{cam_R_m2c, cam_t_m2c}]") from None
     rgb = np.empty((V, H, W, 3), np.uint8)
     depth = np.empty((V, H, W), np.float32)
     mask = np.empty((V, H, W), bool)
@@ -319,9 +340,9 @@ def read_object_record(set_dir: str | Path, obj_id: int) -> dict | None:
     """The ``object.json`` of a finished object, or None if the object is not (completely) there."""
     d = Path(set_dir) / object_dir_name(obj_id)
     try:
-        record = json.loads((d / OBJECT_JSON).read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
+        record = _read_json(d / OBJECT_JSON)
+    except ObjectSetError:
+        return None  # load_object names what is wrong with it
     if not isinstance(record, dict):
         return None
     if not all((d / f).is_file() for f in (*_template_files(record.get("schema")), POINTS_FILE, MEMORY_FILE)):
@@ -360,7 +381,7 @@ def write_manifest(set_dir: str | Path, memory: ObjectSetMemory, extra: dict | N
     set_dir = Path(set_dir)
     for o in memory.objects:
         if read_object_record(set_dir, o.info.obj_id) is None:
-            raise ObjectSetError(f"{set_dir}: object {o.info.obj_id} ({o.info.name}) is not completely written; "
+            raise ObjectSetError(f"{set_dir}: object {o.info.obj_id} ({printable(o.info.name)}) is not completely written; "
                                  "cannot write the manifest")
     manifest = {
         "format": "clon-object-set",
@@ -389,10 +410,9 @@ def read_manifest(set_dir: str | Path) -> dict:
     if not path.is_file():
         raise ObjectSetError(f"{set_dir} is not a finished object set: {MANIFEST} is missing "
                              "(onboarding was interrupted or never run; re-run `clon onboard ... --out` on it)")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ObjectSetError(f"{path}: not valid JSON ({exc})") from exc
+    manifest = _read_json(path)
+    if not isinstance(manifest, dict):
+        raise ObjectSetError(f"{path}: expected a JSON object, got {type(manifest).__name__}")
     if manifest.get("format") != "clon-object-set":
         raise ObjectSetError(f"{path}: format is {manifest.get('format')!r}, expected 'clon-object-set'")
     if manifest.get("schema") not in READABLE_SCHEMAS:
@@ -407,6 +427,8 @@ def load_object(set_dir: str | Path, obj_id: int) -> OnboardedObject:
 
     d = Path(set_dir) / object_dir_name(obj_id)
     record = read_object_record(set_dir, obj_id)
+    if record is None and (d / OBJECT_JSON).is_file():
+        _read_json(d / OBJECT_JSON)  # raises what is wrong with it (duplicate key, syntax, ...)
     if record is None:
         raise ObjectSetError(f"{d}: object {obj_id} is missing or incomplete (need {OBJECT_JSON}, {TEMPLATES_JSON} "
                              f"with {'/, '.join(TEMPLATE_DIRS)}/, {POINTS_FILE}, {MEMORY_FILE}); re-run `clon onboard`")
@@ -415,11 +437,11 @@ def load_object(set_dir: str | Path, obj_id: int) -> OnboardedObject:
         raise ObjectSetError(f"{d / OBJECT_JSON}: schema {schema} is not supported (this clon reads schemas "
                              f"{', '.join(map(str, READABLE_SCHEMAS))}); re-run `clon onboard ... --out {set_dir}`")
     templates = _read_legacy_templates(d) if schema == 1 else read_templates(d)
-    try:
+    with funnel_errors(f"{d}: could not read object {obj_id}", ObjectSetError):  # safetensors' own error types
         pts = load_file(str(d / POINTS_FILE))["points_mm"]
-        mem = json.loads((d / MEMORY_FILE).read_text())
-    except Exception as exc:  # safetensors raises its own error types for truncated files
-        raise ObjectSetError(f"{d}: could not read object {obj_id}: {exc}") from exc
+    mem = _read_json(d / MEMORY_FILE)
+    if not isinstance(mem, dict):
+        raise ObjectSetError(f"{d / MEMORY_FILE}: malformed linguistic memory (expected a JSON object)")
     try:
         memory = LinguisticMemory(**mem)
     except TypeError as exc:
@@ -432,9 +454,16 @@ def load_object_set(path: str | Path) -> ObjectSetMemory:
     """Read a finished onboarded object set (``clon onboard --out``) into an :class:`ObjectSetMemory`."""
     path = Path(path)
     manifest = read_manifest(path)
-    objects = [load_object(path, int(o["obj_id"])) for o in manifest.get("objects", [])]
+    try:
+        ids = [int(o["obj_id"]) for o in manifest.get("objects", [])]
+        e_app, g_dis = float(manifest["e_app"]), float(manifest["g_dis"])
+        generic = tuple(str(p) for p in manifest.get("generic_prompts", GENERIC_PROMPTS))
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise ObjectSetError(f"{path / MANIFEST}: malformed ({exception_reason(exc)}); expected objects [{{obj_id}}], "
+                             "e_app, g_dis, generic_prompts") from None
+    objects = [load_object(path, i) for i in ids]
     if not objects:
         raise ObjectSetError(f"{path / MANIFEST}: lists no objects")
-    return ObjectSetMemory(objects=objects, e_app=float(manifest["e_app"]), g_dis=float(manifest["g_dis"]),
-                           metadata=manifest.get("metadata"), generic_prompts=tuple(manifest.get("generic_prompts", GENERIC_PROMPTS)),
+    return ObjectSetMemory(objects=objects, e_app=e_app, g_dis=g_dis,
+                           metadata=manifest.get("metadata"), generic_prompts=generic,
                            clon_version=str(manifest.get("clon_version", "")), schema=int(manifest["schema"]))

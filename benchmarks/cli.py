@@ -7,7 +7,11 @@ heavy import happens inside a handler.
 
 from __future__ import annotations
 
+from clon import cli_args
 from clon.benchmarks.synth_config import SynthConfig
+
+MAX_SIDE = 8192  # px; the runtime refuses images above 50 MP (runtime/config.py MAX_IMAGE_PIXELS)
+MAX_COUNT = 10_000  # scenes, views, instances, distractors
 
 
 def register(sub) -> None:
@@ -31,14 +35,14 @@ def _register_synth(sub) -> None:
     )
     p.add_argument("--models", required=True, help="BOP models folder (models_info.json + obj_XXXXXX.ply, mm)")
     p.add_argument("--out", required=True, help="dataset folder to write (DATASET/test/XXXXXX/...)")
-    p.add_argument("--scenes", type=int, help=f"number of scenes (default {d.scenes})")
-    p.add_argument("--images-per-scene", type=int, help=f"camera views per scene (default {d.images_per_scene})")
-    p.add_argument("--seed", type=int, help=f"random seed (default {d.seed})")
-    p.add_argument("--width", type=int, help=f"image width (default {d.width})")
-    p.add_argument("--height", type=int, help=f"image height (default {d.height})")
-    p.add_argument("--objects-per-scene", type=int, nargs=2, metavar=("MIN", "MAX"),
+    p.add_argument("--scenes", type=cli_args.positive_int(MAX_COUNT), help=f"number of scenes (default {d.scenes})")
+    p.add_argument("--images-per-scene", type=cli_args.positive_int(MAX_COUNT), help=f"camera views per scene (default {d.images_per_scene})")
+    p.add_argument("--seed", type=cli_args.seed, help=f"random seed (default {d.seed})")
+    p.add_argument("--width", type=cli_args.int_range(16, MAX_SIDE), help=f"image width (default {d.width})")
+    p.add_argument("--height", type=cli_args.int_range(16, MAX_SIDE), help=f"image height (default {d.height})")
+    p.add_argument("--objects-per-scene", type=cli_args.positive_int(MAX_COUNT), nargs=2, metavar=("MIN", "MAX"),
                    help="GT instances per scene, drawn with repeats (default {} {})".format(*d.objects_per_scene))
-    p.add_argument("--distractors", type=int, help=f"grey primitive distractors per scene (not GT; default {d.distractors})")
+    p.add_argument("--distractors", type=cli_args.non_negative_int(MAX_COUNT), help=f"grey primitive distractors per scene (not GT; default {d.distractors})")
     p.add_argument("--bin", action="store_true", default=None, help="drop into a bin instead of onto an open plane")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)

@@ -443,14 +443,7 @@ def synthesize(models_dir: str | Path, out_dir: str | Path, cfg: SynthConfig, pr
 
 def load_distractor_masks(ds: bop_dataset.BopDataset, scene_id: int, im_id: int) -> list[np.ndarray]:
     """The non-GT distractor masks ``clon synth`` stores beside the BOP files (empty list if none)."""
-    import cv2
-
     d = ds.scene_dir(scene_id) / "mask_distractor"
-    out = []
-    for p in sorted(d.glob(f"{im_id:06d}_*.png")) if d.is_dir() else []:
-        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if m is None:
-            raise bop_dataset.BopFormatError(f"{p}: cannot be decoded as a mask image")
-        out.append(m > 127)
-    return out
+    paths = sorted(d.glob(f"{im_id:06d}_*.png")) if d.is_dir() else []
+    return [bop_dataset.read_mask(p, ds.image_hw(scene_id, im_id)) for p in paths]
 

@@ -32,17 +32,23 @@ class FileWriteError(ClonError, OSError):
     """A file or folder could not be written (also an ``OSError``, for callers that catch those)."""
 
 
-def _process_start_time() -> float:
-    """Wall-clock start of this process (Linux /proc), else the time this module was imported."""
+def process_start_time(pid: int | str = "self") -> float | None:
+    """Wall-clock start of process ``pid`` (Linux /proc), None where /proc cannot tell (gone, other OS)."""
     try:
-        with open("/proc/self/stat", "rb") as f:
+        with open(f"/proc/{pid}/stat", "rb") as f:
             fields = f.read().rsplit(b")", 1)[1].split()
         ticks = int(fields[19])  # field 22 (starttime) counted from field 3
         with open("/proc/stat", "rb") as f:
             btime = next(int(line.split()[1]) for line in f if line.startswith(b"btime "))
         return btime + ticks / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError, StopIteration):
-        return time.time()
+        return None
+
+
+def _process_start_time() -> float:
+    """Wall-clock start of this process (Linux /proc), else the time this module was imported."""
+    start = process_start_time()
+    return time.time() if start is None else start
 
 
 PROCESS_START = _process_start_time() - 1.0  # btime has 1 s resolution: never call our own files stale
@@ -200,3 +206,22 @@ def write_image_atomic(path: str | os.PathLike, bgr) -> Path:
     if not ok:
         raise ValueError(f"cannot encode an image as {ext!r} for {path}")
     return write_bytes_atomic(path, buf.tobytes())
+
+
+class DuplicateKeyError(ValueError):
+    """A JSON object names one key twice: ``json`` would silently keep the last value."""
+
+
+def _refuse_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise DuplicateKeyError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
+def loads_json_strict(text: str | bytes) -> Any:
+    """``json.loads`` that refuses a key given twice in one object (a ``ValueError``, like a syntax error),
+    so a hand-edited calibration or manifest never means something other than what it shows."""
+    return json.loads(text, object_pairs_hook=_refuse_duplicate_keys)

@@ -161,9 +161,10 @@ def pack_bundle(
     s_dis = cues.s_dis(prototypes)
 
     if sam3:
-        from clon.runtime.text import TextEncoder
+        from clon.runtime.text import TextEncoder, embedding_table_rows
 
-        encoder = TextEncoder(make_session(graphs["sam3_text"], options), tokenizer)
+        encoder = TextEncoder(make_session(graphs["sam3_text"], options), tokenizer,
+                              embedding_rows=embedding_table_rows(graphs["sam3_text"]))
         features, mask = encoder.embed([p.text for p in prompts])
         arrays["prompt_features"] = features.astype(np.float32)
         arrays["prompt_mask"] = mask.astype(np.int64)

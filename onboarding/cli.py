@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from clon import cli_args
+from clon.display import printable
+
 VLM_HELP = """where the linguistic memory comes from:
   fallback             no model: dominant template colour ("Yellow object"), labelled colour-fallback
   qwen:ID_OR_DIR       Qwen2.5-VL via transformers (hub id or local folder), greedy decoding
@@ -38,40 +41,19 @@ def register(sub) -> None:
                    help='set-level tag added to prompt Rule 2, e.g. "industrial object" (the paper\'s sentence)')
     p.add_argument("--units", default="mm", choices=["mm", "cm", "m"], help="units of the input meshes (BOP: mm)")
     p.add_argument("--names", default=None, metavar="A,B,...", help="comma-separated human names, one per object")
-    p.add_argument("--distance-mm", type=float, default=None,
+    p.add_argument("--distance-mm", type=cli_args.positive_float(1e6), default=None,
                    help="fixed template camera distance (CNOS: 400); default 2 x object diameter")
     p.add_argument("--no-previews", action="store_true", help="do not write PNG previews (views/)")
     p.set_defaults(func=run_onboard)
 
 
-def _show_scale_warnings(show_other):
-    """``warnings.showwarning`` that prints mesh-scale warnings as one ``clon: warning:`` line, at once."""
-    import sys
-
-    from clon.onboarding.meshes import MeshScaleWarning
-
-    def show(message, category, filename, lineno, file=None, line=None):
-        if issubclass(category, MeshScaleWarning):
-            print(f"clon: warning: {message}", file=sys.stderr)
-        else:
-            show_other(message, category, filename, lineno, file, line)
-
-    return show
-
-
 def run_onboard(args) -> int:
-    import warnings
-
     from clon.fileio import check_output_dir, remove_stale_temps
-    from clon.onboarding.meshes import MeshScaleWarning
 
     out = check_output_dir(args.out, "--out")
     if out.is_dir():
         remove_stale_temps(out)  # temps of a killed run (object folders: the object set cleans its own)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", MeshScaleWarning)
-        warnings.showwarning = _show_scale_warnings(warnings.showwarning)
-        return _run_onboard(args, out)
+    return _run_onboard(args, out)
 
 
 def _run_onboard(args, out) -> int:
@@ -97,9 +79,9 @@ def _run_onboard(args, out) -> int:
     for o in mem.objects:
         t = report.render_seconds.get(o.info.obj_id)
         timing = f"{t:.2f} s render" if t is not None else "reused"
-        print(f"  {o.info.obj_id:>4} {o.info.name:<16} e_app {o.e_app:.3f}  [{timing}]  {o.memory.source}: "
-              + "; ".join(o.memory.phrases))
-    print(f"  set: e_app {mem.e_app:.3f}  g_dis {mem.g_dis:.3f}  generic prompts {list(mem.generic_prompts)}")
+        print(f"  {o.info.obj_id:>4} {printable(o.info.name):<16} e_app {o.e_app:.3f}  [{timing}]  {o.memory.source}: "
+              + "; ".join(printable(ph) for ph in o.memory.phrases))
+    print(f"  set: e_app {mem.e_app:.3f}  g_dis {mem.g_dis:.3f}  generic prompts {[printable(g) for g in mem.generic_prompts]}")
     for w in report.warnings:
-        print(f"warning: {w}")
+        print(f"warning: {printable(w, limit=1000)}")
     return 0

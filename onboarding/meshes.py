@@ -31,18 +31,19 @@ class ObjectInputError(ClonError):
     """A models folder, models_info.json or mesh file is missing, malformed or degenerate."""
 
 
-class MeshScaleWarning(UserWarning):
-    """An object's diameter is outside 1 mm - 5 m: the mesh's units were probably given wrongly."""
+class MeshScaleError(ObjectInputError):
+    """An object's diameter is outside 1 mm - 5 m: the mesh's units were almost surely given wrongly."""
 
 
-def check_scale(info: ObjectInfo, source: Path, units: str) -> str | None:
-    """Warn (and return the message) when ``info.diameter_mm`` is implausible, with a ``--units`` hint."""
-    import warnings
+def check_scale(info: ObjectInfo, source: Path, units: str) -> None:
+    """Refuse an implausible ``info.diameter_mm``, naming the size found and the ``--units`` to pass.
 
+    Onboarding a mesh read in the wrong units would not fail later: it renders templates of a 0.1 mm or a
+    100 m object, whose cue statistics and model points then silently mean nothing."""
     lo, hi = PLAUSIBLE_DIAMETER_MM
     d = float(info.diameter_mm)
     if lo <= d <= hi:
-        return None
+        return
     raw = d / units_scale(units)
     cands = [(abs(math.log10(raw * f / TYPICAL_DIAMETER_MM)), u, raw * f) for u, f in UNITS_TO_MM.items()
              if u != units and lo <= raw * f <= hi]
@@ -50,11 +51,9 @@ def check_scale(info: ObjectInfo, source: Path, units: str) -> str | None:
         _, u, du = min(cands)
         hint = f"if the mesh is in {u}, pass --units {u} (diameter {du:g} mm)"
     else:
-        hint = f"check the mesh's scale and its --units ({'|'.join(UNITS_TO_MM)})"
-    msg = (f"object {info.obj_id} '{info.name}' ({source}): diameter {d:g} mm with --units {units} is outside "
-           f"the plausible {lo:g} mm - {hi / 1000:g} m; {hint}")
-    warnings.warn(msg, MeshScaleWarning, stacklevel=2)
-    return msg
+        hint = f"rescale the mesh, or pass the --units it is in ({'|'.join(UNITS_TO_MM)})"
+    raise MeshScaleError(f"object {info.obj_id} '{info.name}' ({source}): diameter {d:g} mm with --units {units} is "
+                         f"outside the plausible {lo:g} mm - {hi / 1000:g} m, so its units are almost surely wrong; {hint}")
 
 
 @dataclass

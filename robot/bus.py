@@ -36,6 +36,7 @@ from clon.robot.control_table import (
     MOTION_REGISTER_RANGES,
     PROTOCOL_VERSION,
     Motor,
+    RegisterValueError,
     check_motion_register,
     decode_register,
     encode_register,
@@ -123,6 +124,14 @@ _ERROR_BITS = (
     (ERRBIT_VOLTAGE, "input voltage"),
     (ERRBIT_ANGLE, "angle sensor"),
 )
+
+
+def _encoded(register: str, name: str, value: int) -> int:
+    """The raw register word, or a named error (nothing sent) for a value the register cannot hold."""
+    try:
+        return encode_register(register, value)
+    except ValueError as exc:
+        raise RegisterValueError(f"motor {name!r}: {register}={value} cannot be written: {exc}") from None
 
 
 class _Port(scs.PortHandler):
@@ -256,15 +265,26 @@ class FeetechBus:
                 raise PortBusyError(f"serial port {self.port_name!r} {what}: {text}") from None
             raise BusError(f"cannot open serial port {self.port_name!r}: {text}") from None
 
-    def connect(self, check: bool = True) -> None:
-        """Open the port and check that every expected motor answers with the expected model."""
+    def connect(self, check: bool = True, check_error_bits: bool = True) -> None:
+        """Open the port and check that every expected motor answers with the expected model.
+
+        ``check_error_bits=False`` accepts a motor whose status packets carry a hardware-error bit (a latched
+        overload answers every packet with bit 5 until it is released): ``status`` must show such a motor and
+        ``recover`` must reach it, so both connect this way.
+        """
         self.open()
         self.connected = True
         if not check:
             return
         found: dict[str, int | None] = {}
-        for name, m in self.motors.items():
-            found[name] = self.ping(name)
+        try:
+            for name in self.motors:
+                found[name] = self.ping(name, check_error_bits=check_error_bits)
+        except MotorHardwareError as exc:  # the port stays open: the caller's disconnect turns torque off
+            raise type(exc)(
+                f"{exc}; `clon robot status --port {self.port_name}` shows every motor's error bits and "
+                "`clon robot recover` releases an overload"
+            ) from None
         missing = [n for n, model in found.items() if model is None]
         if len(missing) == len(self.motors):
             other = self._probe_other_baudrates()
@@ -448,15 +468,16 @@ class FeetechBus:
             last = type(last)(f"{last} (after {attempts + prior} attempts)")
         raise last
 
-    def ping(self, motor: str | int) -> int | None:
-        """Model number of the motor, or None if nothing answers."""
+    def ping(self, motor: str | int, check_error_bits: bool = True) -> int | None:
+        """Model number of the motor, or None if nothing answers; with ``check_error_bits`` an error bit in the
+        reply raises ``MotorHardwareError``."""
         m = self._motor(motor)
 
         def once():
             model, result, error = self._sdk(m, "ping", self._ph.ping, self._port, m.id)
             if result == scs.COMM_RX_TIMEOUT:
                 raise MotorNotRespondingError(f"motor id {m.id} did not answer a ping")
-            self._check(m, "ping", result, error)
+            self._check(m, "ping", result, error if check_error_bits else 0)
             return model
 
         try:
@@ -536,7 +557,7 @@ class FeetechBus:
         value = self._value(register, m.name, value)
         if register == "Torque_Enable" and value:
             self._held_goal_in_range(m.name, self.read("Goal_Position", m.name), "its stored Goal_Position")
-        raw = list(encode_register(register, value).to_bytes(size, "little"))
+        raw = list(_encoded(register, m.name, value).to_bytes(size, "little"))
 
         def once():
             result, error = self._sdk(m, f"write {register}", self._ph.writeTxRx, self._port, m.id, addr, size, raw)
@@ -633,7 +654,7 @@ class FeetechBus:
         params = []
         for name, value in values.items():
             m = self._motor(name)
-            raw = encode_register(register, self._value(register, m.name, value))
+            raw = _encoded(register, m.name, self._value(register, m.name, value))
             params.append((m.id, list(raw.to_bytes(size, "little"))))
         if register == "Torque_Enable" and any(values.values()):
             raise BusError("sync write Torque_Enable=1 is not allowed: use enable_torque(), which holds the pose")

@@ -12,12 +12,12 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from clon.errors import ClonError
-from clon.fileio import write_json_atomic
+from clon.fileio import DuplicateKeyError, loads_json_strict, write_json_atomic
 from clon.robot.control_table import MAX_TICK
 from clon.robot.kinematics import GRIPPER_LIMITS_DEG, SO101_JOINTS
 from clon.robot.so101 import MOTOR_NAMES, SO101_MOTORS
@@ -35,18 +35,34 @@ def homing_offset_for(raw: int) -> int:
     return max(-2047, min(2047, d))
 
 
+OFFSET_LIMIT = 2047  # Homing_Offset is sign-magnitude with the sign in bit 11 (STS3215 memory table, address 31)
+
+
+def _wrapped_offset(offset: int) -> int:
+    """An offset taken modulo one turn into -2048..2047 (Present = raw - offset mod 4096 either way)."""
+    return (int(offset) + 2048) % 4096 - 2048
+
+
 def unwrap_range(c: "MotorCalibration") -> "MotorCalibration":
-    """A range stored across the seam (range_min > range_max: min..4095 then 0..max) made contiguous: the
-    homing offset moves by the shift that brings the range's middle to 2047, and the range moves with it."""
+    """A range stored across the seam (range_min > range_max: min..4095 then 0..max) made contiguous by moving
+    the zero: a shift ``s`` of the homing offset moves every Present tick by -s, so the same physical range and
+    the same physical middle (the degrees zero) come out as one interval.
+
+    The register holds every residue of the offset modulo 4096 but one (2048 = -2048, outside +-2047). The
+    shift that puts the middle at 2047 and the one a tick below it both keep the range inside 0..4095 whenever
+    it is not the full turn (span <= 4094 ticks), and they give two different residues, so one of them fits.
+    A full turn (span 4095: every tick) is [0, 4095] at whichever shift fits; at the lower one its zero moves
+    by one tick."""
     if c.range_min <= c.range_max:
         return c
-    span = c.range_max + 4096 - c.range_min
-    shift = (c.range_min + span // 2 - HALF_TURN) % 4096  # Present ticks to subtract
-    offset = (c.homing_offset + shift + 2048) % 4096 - 2048
-    if not -2047 <= offset <= 2047:
-        offset = offset + 4096 if offset < 0 else offset - 4096
-    lo, hi = (c.range_min - shift) % 4096, (c.range_max - shift) % 4096
-    return MotorCalibration(c.id, c.drive_mode, offset, lo, hi)
+    span = c.range_max + 4096 - c.range_min  # ticks from range_min up to range_max across the seam, 1..4095
+    ideal = (c.range_min + span // 2 - HALF_TURN) % 4096
+    shift = next(s for s in (ideal, ideal - 1) if abs(_wrapped_offset(c.homing_offset + s)) <= OFFSET_LIMIT)
+    lo = (c.range_min - shift) % 4096
+    hi = min(lo + span, MAX_TICK)
+    if hi - lo < span:  # the full turn at the lower shift: still every tick
+        lo, hi = 0, MAX_TICK
+    return MotorCalibration(c.id, c.drive_mode, _wrapped_offset(c.homing_offset + shift), lo, hi)
 
 
 class CalibrationError(ClonError):
@@ -232,7 +248,9 @@ def load_calibration(path: str | Path) -> Calibration:
     except OSError as exc:
         raise CalibrationError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     try:
-        data = json.loads(text)
+        data = loads_json_strict(text)
+    except DuplicateKeyError as exc:  # json.loads would keep the last one: the file means two things
+        raise CalibrationError(f"{path}: {exc} in one JSON object; each motor and field may appear once") from None
     except json.JSONDecodeError as exc:
         raise CalibrationError(f"{path}: not valid JSON ({exc}); expected {expected}") from None
     except RecursionError:
@@ -257,13 +275,43 @@ def default_calibration() -> Calibration:
 
 
 # ---- bus side ------------------------------------------------------------------------------------
-def write_to_bus(cal: Calibration, bus) -> None:
-    """Store offsets and limits in the motors' EPROM (torque must be off; LeRobot's write_calibration)."""
-    bus.disable_torque()
+EPROM_RANGES = {  # what the STS3215 registers hold (memory table: addresses 31, 9, 11)
+    "Homing_Offset": (-OFFSET_LIMIT, OFFSET_LIMIT),
+    "Min_Position_Limit": (0, MAX_TICK),
+    "Max_Position_Limit": (0, MAX_TICK),
+}
+
+
+def eprom_plan(cal: Calibration, motors: Collection[str]) -> list[tuple[str, str, int]]:
+    """Every (motor, register, value) ``write_to_bus`` stores, each checked against what its register holds
+    and the range contiguous, so a value that cannot be stored is refused before the first motor's EPROM is
+    touched (a half-written arm would carry two calibrations)."""
+    plan = []
     for name, c in cal.motors.items():
-        bus.write("Homing_Offset", name, c.homing_offset)
-        bus.write("Min_Position_Limit", name, c.range_min)
-        bus.write("Max_Position_Limit", name, c.range_max)
+        who = f"calibration {cal.source}: motor {name!r}"
+        if name not in motors:
+            raise CalibrationError(f"{who} is not on this bus (it has {list(motors)}); nothing was written")
+        values = (("Homing_Offset", c.homing_offset), ("Min_Position_Limit", c.range_min),
+                  ("Max_Position_Limit", c.range_max))
+        for register, value in values:
+            lo, hi = EPROM_RANGES[register]
+            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+                raise CalibrationError(f"{who}: {register} {value!r} cannot be stored (the register holds "
+                                       f"{lo}..{hi}); nothing was written to any motor")
+        if c.range_min >= c.range_max:
+            raise CalibrationError(f"{who}: range [{c.range_min}, {c.range_max}] is not one interval (re-home it "
+                                   "with unwrap_range first); nothing was written to any motor")
+        plan += [(name, register, value) for register, value in values]
+    return plan
+
+
+def write_to_bus(cal: Calibration, bus) -> None:
+    """Store offsets and limits in the motors' EPROM (torque must be off; LeRobot's write_calibration), after
+    the whole plan is validated (``eprom_plan``)."""
+    plan = eprom_plan(cal, bus.motors)
+    bus.disable_torque()
+    for name, register, value in plan:
+        bus.write(register, name, value)
 
 
 def check_against_bus(cal: Calibration, bus) -> None:

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from clon import decode_check
 from clon.errors import ClonError
 
 
@@ -17,13 +16,7 @@ def capture_frame(image: str | None = None, camera: int | None = None, warmup: i
     import cv2
 
     if image is not None:
-        path = Path(image)
-        if not path.is_file():
-            raise CameraError(f"image {str(path)!r} not found")
-        frame = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if frame is None:
-            raise CameraError(f"image {str(path)!r} could not be decoded (expected PNG/JPG)")
-        return frame
+        return decode_check.read_image_file(image, cv2.IMREAD_COLOR, CameraError)
     if camera is None:
         raise CameraError("no frame source: pass --image FILE or --camera INDEX")
     cap = cv2.VideoCapture(int(camera))

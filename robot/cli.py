@@ -74,7 +74,8 @@ def register(sub) -> None:
     p.add_argument("--baudrate", type=int, default=1_000_000, help=BAUD_HELP)
     p.add_argument("--speed", type=float, default=3000.0, help="motor speed when Goal_Velocity is 0 (ticks/s)")
     p.add_argument("--fault", action="append", default=[], metavar="ID:KIND[@N]",
-                   help="inject a fault: KIND is silent, bad_checksum or overload; @N = after N goal writes")
+                   help="inject a fault: KIND is silent, bad_checksum, overload (until a power cycle) or tripped "
+                        "(overload protection latched until torque off); @N = after N goal writes")
     p.add_argument("--calibrated", action="store_true",
                    help="store the nominal calibration in the motors (use with --calibration of `pick`: see README)")
     p.add_argument("--calibration-out", help="also write that nominal calibration as LeRobot JSON here")
@@ -215,7 +216,7 @@ def _status(args) -> int:
         raise ClonError(f"--interval {args.interval}: expected 0..60 seconds")
     cal = load_calibration(args.calibration) if args.calibration else None
     bus = FeetechBus(args.port, baudrate=args.baudrate, calibration=cal)
-    bus.connect()
+    bus.connect(check_error_bits=False)  # a latched error is what this command is for: show it, do not refuse it
     problems: list[str] = []
     try:
         for k in range(args.watch):
@@ -249,7 +250,7 @@ def _recover(args) -> int:
         raise ClonError(f"--torque-limit {args.torque_limit}: expected 1..100 %")
     cal = load_calibration(args.calibration)
     bus = FeetechBus(args.port, baudrate=args.baudrate, calibration=cal)
-    bus.connect()
+    bus.connect(check_error_bits=False)  # a fresh process meets the overload latched: reach the motors anyway
     try:
         before = recover(bus, cal, args.wait, args.torque_limit * 10, enable=not args.no_enable)
     except BaseException:

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 
+from clon import decode_check
 from clon.errors import ClonError
 from clon.robot.mujoco_gl import import_mujoco
 from clon.robot.pick import DetectionSource
@@ -89,18 +91,14 @@ def retry_summary(bus) -> str:
 
 
 def load_depth(path: str) -> np.ndarray:
-    """A depth image: ``.npy`` in metres, or a 16-bit PNG in millimetres (RealSense convention)."""
-    from pathlib import Path
-
-    p = Path(path)
-    if not p.is_file():
-        raise ClonError(f"depth image {path!r} not found")
-    if p.suffix.lower() == ".npy":
-        return np.load(p).astype(float)
+    """A depth image: ``.npy`` in metres, or a 16-bit PNG in millimetres (RealSense convention); both
+    checked from their headers before anything is decoded."""
     import cv2
 
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if img is None or img.ndim != 2 or img.dtype != np.uint16:
+    if Path(path).suffix.lower() == ".npy":
+        return decode_check.read_npy(path, ClonError, what="depth").astype(float)
+    img = decode_check.read_image_file(path, cv2.IMREAD_UNCHANGED, ClonError, channels=(1, 1), what="depth")
+    if img.ndim != 2 or img.dtype != np.uint16:
         raise ClonError(f"{path}: expected a single-channel 16-bit PNG in mm (or a .npy in m)")
     return img.astype(float) / 1000.0
 

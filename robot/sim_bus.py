@@ -4,8 +4,11 @@ The real ``scservo_sdk`` (which opens the port with pyserial) talks to it unchan
 the calibration procedure and pick-and-place run end to end without hardware. Each motor keeps its
 control table in memory; goals are approached at a finite speed; faults can be injected (a silent
 motor, corrupt checksums, the overload bit), immediately or after a number of goal writes so that a
-fault can strike mid-motion. ``unplug()`` pulls the virtual USB cable (the pty goes away, as a real
-adapter's tty does), and ``reply_filter`` lets a test corrupt, truncate or replace the replies (fuzzing).
+fault can strike mid-motion. The motors' state lives as long as the ``SimBus`` (for ``clon robot
+sim-bus``, its process): like a real arm it outlives the programs that open its port, so a fault latched
+while one process drove the arm is still there when the next one connects. ``unplug()`` pulls the
+virtual USB cable (the pty goes away, as a real adapter's tty does), and ``reply_filter`` lets a test
+corrupt, truncate or replace the replies (fuzzing).
 ``set_link(loss, corrupt)`` makes the cable lossy: each status packet a motor sends is dropped or has its
 checksum garbled with that probability (per motor or for all), the "no status packet" / "incorrect status
 packet" reads SO-101 owners meet on real buses. ``set_obstacle`` puts something rigid in a joint's way: the motor stalls there and its Present_Load rises with
@@ -42,7 +45,9 @@ from clon.robot.so101 import SO101_MOTORS
 
 INST_PING, INST_READ, INST_WRITE, INST_SYNC_READ, INST_SYNC_WRITE = 1, 2, 3, 0x82, 0x83
 BROADCAST_ID = 0xFE
-FAULTS = ("silent", "bad_checksum", "overload")
+# "overload": the error stays until a power cycle (``clear_faults``); "tripped": the servo's overload protection
+# has tripped and stays latched (Status bit 5, torque off) until Torque_Enable=0 is written, as an STS3215's does
+FAULTS = ("silent", "bad_checksum", "overload", "tripped")
 LOAD_PER_TICK = 25.0  # Present_Load units (0.1 %) per tick of position error a stalled servo cannot close
 DEFAULT_SPEED = 3000.0  # ticks/s when Goal_Velocity is 0 (about 260 deg/s, an unloaded STS3215 at 12 V)
 
@@ -274,7 +279,7 @@ class SimBus:
 
     def _activate(self, m: SimMotor, fault: str) -> None:
         m.faults.add(fault)
-        if fault == "overload":  # the servo's protection unloads the motor and reports it
+        if fault in ("overload", "tripped"):  # the servo's protection unloads the motor and reports it
             m.set("Status", m.get("Status") | ERRBIT_OVERLOAD)
             m.set("Torque_Enable", 0)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from clon.errors import ClonError
-from clon.fileio import write_json_atomic
+from clon.fileio import DuplicateKeyError, loads_json_strict, write_json_atomic
 
 
 class TableCalibrationError(ClonError):
@@ -170,7 +170,10 @@ def _read_json(path: str | Path, what: str) -> dict:
     if not path.is_file():
         raise TableCalibrationError(f"{what} file {str(path)!r} not found")
     try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
+        data = loads_json_strict(path.read_bytes().decode("utf-8"))
+    except DuplicateKeyError as exc:  # json.loads would keep the last one: the file means two things
+        raise TableCalibrationError(f"{path}: {exc} in one JSON object of the {what}; each key may appear once") \
+            from None
     except UnicodeDecodeError:
         raise TableCalibrationError(f"{path}: a binary file, not UTF-8 text; expected a {what} JSON object") from None
     except OSError as exc:

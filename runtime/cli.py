@@ -6,8 +6,15 @@ import argparse
 import sys
 from pathlib import Path
 
+from clon import cli_args
 from clon.errors import ClonError
 from clon.runtime import config as _cfg
+
+# the largest useful request: an npz of uint8 RGB + float64 depth at the runtime's pixel limit is ~11 B/px
+MAX_BODY_MB = 1024.0
+MAX_CHUNK = 256  # prompts per decoder call; each adds ~0.24 GB at full size (config.DEFAULT_CHUNK)
+MAX_KEPT_PER_PROMPT = 1e4  # queries kept per prompt; beyond the decoder's query count every query is kept
+MAX_DEPTH_SCALE = 1e4  # depth * scale = mm: one raw unit of 10 m is beyond any depth sensor
 
 
 class PromptSpecError(ClonError):
@@ -33,7 +40,7 @@ def _detector_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", required=True, type=Path, help="bundle file written by `clon export`")
     g = p.add_argument_group("onnxruntime")
     g.add_argument("--providers", default="cpu", help="execution providers in priority order, comma separated: cpu, cuda, tensorrt (default: cpu)")
-    g.add_argument("--threads", type=int, default=None, help="intra-op threads per session (default: all cores)")
+    g.add_argument("--threads", type=cli_args.threads(), default=None, help="intra-op threads per session (default: all cores)")
     g.add_argument("--opt-level", default="all", choices=("none", "basic", "extended", "all"), help="ORT graph optimisation level (default: all)")
     g.add_argument("--engine", default="onnxruntime", choices=_cfg.ENGINES,
                    help="what runs the graphs: onnxruntime (default) or OpenVINO (pip install openvino), which uses "
@@ -42,14 +49,14 @@ def _detector_args(p: argparse.ArgumentParser) -> None:
                    help="--engine openvino: auto = bf16 where the CPU has bf16 units, else fp32 (default auto)")
     g = p.add_argument_group("detection (defaults: paper / reference values)")
     d = _cfg.DetectorConfig()
-    g.add_argument("--score-threshold", type=float, default=None,
+    g.add_argument("--score-threshold", type=cli_args.probability, default=None,
                    help=f"SAM 3 query score sigmoid(logit)*sigmoid(presence) to keep (default {d.score_threshold})")
-    g.add_argument("--kept-per-prompt", type=float, default=None, metavar="K",
+    g.add_argument("--kept-per-prompt", type=cli_args.positive_float(MAX_KEPT_PER_PROMPT), default=None, metavar="K",
                    help="calibrate the SAM 3 score threshold on the first image so ~K queries per prompt pass "
                         "(for random-weight bundles, whose scores never reach 0.5; overrides --score-threshold; default off)")
-    g.add_argument("--tau-iou", type=float, default=None, help=f"mask-IoU NMS threshold over pooled proposals (default {d.tau_iou})")
-    g.add_argument("--tau-match", type=float, default=None, help=f"keep a detection when its final score exceeds this (default {d.tau_match})")
-    g.add_argument("--chunk-size", type=int, default=None,
+    g.add_argument("--tau-iou", type=cli_args.probability, default=None, help=f"mask-IoU NMS threshold over pooled proposals (default {d.tau_iou})")
+    g.add_argument("--tau-match", type=cli_args.float_range(-1.0, 1.0), default=None, help=f"keep a detection when its final score exceeds this (default {d.tau_match})")
+    g.add_argument("--chunk-size", type=cli_args.positive_int(MAX_CHUNK), default=None,
                    help=f"prompts decoded per SAM 3 decoder call (default {d.chunk_size}; 1-4 on CPU, more on GPU)")
     g.add_argument("--prompt-set", default=None, choices=_cfg.PROMPT_SETS,
                    help=f"which prompts to run (ablation; default {d.prompt_set} = generic + every linguistic memory phrase)")
@@ -75,11 +82,11 @@ def register(sub) -> None:
     p.add_argument("input", type=Path, help="image file, folder of images, BOP split folder (e.g. lmo/test) or one BOP scene folder")
     _detector_args(p)
     p.add_argument("--depth", type=Path, default=None, help="depth file (uint16 PNG/TIFF or .npy) for an image, or a folder of them with the images' names")
-    p.add_argument("--depth-scale", type=float, default=None, help="depth * scale = mm (BOP depth_scale; default 1, or from --camera)")
+    p.add_argument("--depth-scale", type=cli_args.positive_float(MAX_DEPTH_SCALE), default=None, help="depth * scale = mm (BOP depth_scale; default 1, or from --camera)")
     p.add_argument("--depth-units", choices=("mm", "m"), default=None, help="unit of .npy depth arrays (required for .npy)")
     p.add_argument("--camera", type=Path, default=None, help="intrinsics JSON: {cam_K}, {K}, {fx,fy,cx,cy} or a BOP scene_camera.json")
-    p.add_argument("--scene-id", type=int, default=0, help="scene_id written for plain images (default 0)")
-    p.add_argument("--image-id", type=int, default=None,
+    p.add_argument("--scene-id", type=cli_args.bop_id, default=0, help="scene_id written for plain images (default 0)")
+    p.add_argument("--image-id", type=cli_args.bop_id, default=None,
                    help="image_id for a single image, also the entry read from a BOP scene_camera.json "
                         "(default: its numeric file name, else the file's only entry, else 0)")
     p.add_argument("--targets", choices=("bop19", "bop24", "all"), default="all", help="BOP split: which images (targets file or all; default all)")
@@ -88,7 +95,7 @@ def register(sub) -> None:
                    help="BOP results JSON to write (a list, BOP format), with a sidecar OUT.meta.json saying where "
                         "the detections came from (random weights, proposal source, bundle sha256, score threshold)")
     p.add_argument("--viz", type=Path, default=None, help="folder for overlay PNGs (masks, boxes, names, scores)")
-    p.add_argument("--limit", type=int, default=None, help="stop after this many images")
+    p.add_argument("--limit", type=cli_args.positive_int(cli_args.MAX_ID), default=None, help="stop after this many images")
     p.set_defaults(func=_detect)
 
     p = sub.add_parser(
@@ -98,15 +105,60 @@ def register(sub) -> None:
     )
     _detector_args(p)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
-    p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0 = any free port)")
-    p.add_argument("--max-body-mb", type=float, default=64.0, help="largest request body accepted (MiB, default 64)")
+    p.add_argument("--port", type=cli_args.port, default=8765, help="TCP port (default 8765; 0 = any free port)")
+    p.add_argument("--max-body-mb", type=cli_args.positive_float(MAX_BODY_MB), default=64.0,
+                   help=f"largest request body accepted (MiB, default 64, at most {MAX_BODY_MB:g})")
     p.set_defaults(func=_serve)
+
+
+class BundlePathError(ClonError):
+    """``--bundle`` names a folder (an object set, most likely) rather than a bundle file."""
+
+
+def object_set_kind(path: Path) -> str | None:
+    """"finished" / "unfinished" when ``path`` is an onboarded object set folder (``clon onboard --out``),
+    told by its marker, ``manifest.json`` with format "clon-object-set" (``artifacts/object_set.py``), or
+    by ``obj_XXXXXX`` folders without it; None otherwise."""
+    from clon.artifacts import object_set
+
+    path = Path(path)
+    if not path.is_dir():
+        return None
+    marker = path / object_set.MANIFEST
+    try:
+        if marker.is_file() and marker.stat().st_size <= 16 << 20:
+            from clon.fileio import loads_json_strict
+
+            if loads_json_strict(marker.read_text()).get("format") == "clon-object-set":
+                return "finished"
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError, RecursionError):
+        pass  # not a readable marker: judged by its object folders below
+    return "unfinished" if any(path.glob("obj_[0-9][0-9][0-9][0-9][0-9][0-9]")) else None
+
+
+def check_bundle_path(path: Path, flag: str = "--bundle") -> None:
+    """A folder given as the bundle is refused with the command that makes a bundle from it."""
+    path = Path(path)
+    if not path.is_dir():
+        return  # a missing or broken file is read_bundle's to report
+    kind = object_set_kind(path)
+    name = path.name or path.absolute().name
+    out = path.parent / f"{name}.clon"
+    if kind == "finished":
+        raise BundlePathError(f"{flag} {path}: that is an object set folder (written by `clon onboard`), not a bundle; "
+                              f"make its bundle first: `clon export {path} --random-tiny --out {out}` (or --sam3/--dinov3 "
+                              f"for the real weights), then pass {flag} {out}")
+    if kind == "unfinished":
+        raise BundlePathError(f"{flag} {path}: that is an unfinished object set folder (no manifest.json), not a bundle; "
+                              f"finish it with `clon onboard MODELS --out {path}`, then `clon export {path} --out {out}`")
+    raise BundlePathError(f"{flag} {path}: is a folder, expected a bundle file (.clon) written by `clon export`")
 
 
 def build_detector(args):
     from clon.runtime.detector import Detector
     from clon.runtime.sessions import SessionOptions
 
+    check_bundle_path(args.bundle)
     prompts = [parse_add_prompt(spec) for spec in args.add_prompt]  # before the (slow) bundle load
     cfg = {name: getattr(args, name) for name in ("score_threshold", "tau_iou", "tau_match", "chunk_size", "prompt_set",
                                                   "app_no_patch", "kept_per_prompt") if getattr(args, name) is not None}
@@ -170,7 +222,7 @@ def _file_jobs(args):
                 dpath = next((c for c in cands if c.is_file()), None)
                 if dpath is None:
                     raise rio.InputError(f"{args.depth}: no depth file named {f.stem}.png|tif|npy for image {f}")
-            depth = (lambda f=f, dpath=dpath, scale=scale: rio.read_depth(dpath, rio.read_image(f).shape[:2], scale, args.depth_units))
+            depth = (lambda f=f, dpath=dpath, scale=scale: rio.read_depth(dpath, rio.image_size(f), scale, args.depth_units))
         yield args.scene_id, (idx if im_id is None else im_id), (lambda f=f: rio.read_image(f)), depth, K, f.stem
 
 
@@ -213,8 +265,10 @@ def _detect(args) -> int:
     n_images, results = _results(args, det)
     records: list[dict] = []
     totals: dict[str, float] = {}
+    rows: list[str] = []
     for scene_id, image_id, name, rgb, dets in tqdm(results, total=n_images, desc="detect", unit="image", disable=n_images < 2):
         records.extend(dets.to_bop(scene_id, image_id))
+        rows.extend(detection_rows(name, dets, limit=MAX_SUMMARY_ROWS + 1 - len(rows)))
         for k, v in dets.timings.items():
             totals[k] = totals.get(k, 0.0) + v
         if args.viz is not None:
@@ -223,11 +277,47 @@ def _detect(args) -> int:
     meta = write_meta(args.out, det, n_images, len(records))
     n = max(1, n_images)
     stages = ", ".join(f"{k} {v / n:.3f}" for k, v in totals.items() if v > 0)
-    print(f"clon detect: {len(records)} detections in {n_images} image(s) -> {args.out} (labels: {meta.name}); "
-          f"mean s/image: {stages}")
+    print(f"clon detect: {len(records)} detections in {n_images} image(s); mean s/image: {stages}")
+    for line in summary_lines(rows, len(records), det.random_weights, threshold_set=args.kept_per_prompt is not None
+                              or args.score_threshold is not None):
+        print(line)
+    print(f"clon detect: wrote {Path(args.out).absolute()} (BOP results) and {meta.absolute()} (where they came from)")
     if det.random_weights:
         print("clon detect: RANDOM WEIGHTS - these detections are meaningless (the data path and timings are real)")
     return 0
+
+
+MAX_SUMMARY_ROWS = 50  # detections listed on the terminal; the results file has them all
+
+
+def detection_rows(image: str, dets, limit: int = MAX_SUMMARY_ROWS) -> list[str]:
+    """One line per detection of one image (at most ``limit``): image, name (``printable``: names come
+    from bundles), score and box x0,y0,x1,y1 in pixels."""
+    from clon.display import printable
+
+    out = []
+    for k in range(min(len(dets), max(0, limit))):
+        x0, y0, x1, y1 = (float(v) for v in dets.boxes_xyxy[k])
+        out.append(f"  {printable(image, limit=40)}  {printable(dets.object_names[k], limit=40)}  "
+                   f"score {float(dets.scores[k]):.3f}  box {x0:.0f},{y0:.0f},{x1:.0f},{y1:.0f}")
+    return out
+
+
+def summary_lines(rows: list[str], n_detections: int, random_weights: bool, threshold_set: bool) -> list[str]:
+    """The per-detection lines ``clon detect`` prints, capped at ``MAX_SUMMARY_ROWS``; with none, "0
+    detections", and for a random-weight bundle at SAM 3's own threshold (``threshold_set`` False: no
+    --kept-per-prompt or --score-threshold) the reason and the flag that fixes it (random scores stay
+    below 0.5, so no query is ever kept)."""
+    if n_detections == 0:
+        lines = ["  0 detections"]
+        if random_weights and not threshold_set:
+            lines.append("  hint: this bundle has RANDOM weights, whose SAM 3 scores never pass its 0.5 threshold; "
+                         "add --kept-per-prompt 10 to calibrate the threshold so ~10 queries per prompt are kept")
+        return lines
+    shown = rows[:MAX_SUMMARY_ROWS]
+    if n_detections > len(shown):
+        shown.append(f"  ... and {n_detections - len(shown)} more (all are in the results file)")
+    return shown
 
 
 def meta_path(out: Path) -> Path:
@@ -264,7 +354,7 @@ def _serve(args) -> int:
     from clon.runtime.server import make_server
 
     det = build_detector(args)
-    server = make_server(det, args.host, args.port, int(args.max_body_mb * 1024 * 1024), log=lambda m: print(m, file=sys.stderr))
+    server = make_server(det, args.host, args.port, max(1, int(args.max_body_mb * 1024 * 1024)), log=lambda m: print(m, file=sys.stderr))
     host, port = server.server_address[:2]
     print(f"clon serve: listening on http://{host}:{port} (POST /detect, GET /health); Ctrl-C stops", flush=True)
     try:

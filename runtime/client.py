@@ -1,7 +1,9 @@
 """Client of ``clon serve`` (stdlib only), used by the robot side:
 
     client = DetectionClient("http://127.0.0.1:8765")
-    for d in client.detect(rgb, depth_mm=depth, K=K):   # [{category_id, name, bbox [x,y,w,h], score, ...}]
+    dets = client.detect(rgb, depth_mm=depth, K=K)   # a Detections, as the local Detector returns
+    print(dets)                                      # table: name, score, box; says RANDOM WEIGHTS if so
+    for d in dets:                                   # records {category_id, name, bbox [x,y,w,h], score, ...}
         ...
 """
 
@@ -9,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 import urllib.error
 import urllib.request
 
@@ -75,6 +78,22 @@ class DetectionClient:
         np.savez(buf, **arrays)
         return self._request("/detect" + ("?masks=1" if with_masks else ""), buf.getvalue(), "application/x-npz")
 
-    def detect(self, rgb: np.ndarray, depth_mm: np.ndarray | None = None, K: np.ndarray | None = None, with_masks: bool = False) -> list[dict]:
-        """Detections as records [{category_id, name, bbox [x,y,w,h], score, cues, ...}], best first."""
-        return self.detect_full(rgb, depth_mm, K, with_masks)["detections"]
+    def detect(self, rgb: np.ndarray, depth_mm: np.ndarray | None = None, K: np.ndarray | None = None,
+               with_masks: bool = False):
+        """The server's detections as the same ``Detections`` record the local ``Detector`` returns (best
+        first; its random-weights flag, source, calibration and timings included, plus ``server`` and
+        ``round_trip`` seconds). Iterating it gives the records {category_id, name, bbox, score, ...}.
+        Masks travel only with ``with_masks=True`` (else ``masks`` is None)."""
+        from clon.runtime.detections import Detections, DetectionsFormatError
+
+        t0 = time.perf_counter()
+        answer = self.detect_full(rgb, depth_mm, K, with_masks)
+        round_trip = time.perf_counter() - t0
+        try:
+            dets = Detections.from_json(answer, where=f"{self.url}/detect answer")
+        except DetectionsFormatError as exc:
+            raise DetectionServerError(str(exc)) from None
+        if isinstance(answer.get("server_time"), (int, float)) and not isinstance(answer.get("server_time"), bool):
+            dets.timings["server"] = float(answer["server_time"])
+        dets.timings["round_trip"] = round_trip
+        return dets

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from clon.decode_check import MAX_IMAGE_PIXELS  # noqa: F401 (one pixel limit for every reader)
 from clon.errors import ClonError
 
 TAU_IOU = 0.5  # mask-IoU NMS over pooled proposals (runtime/nms.py)
@@ -20,7 +21,6 @@ DEFAULT_CHUNK = 2  # prompts per decoder call (full size, fp32: +0.24 GB and 1.9
 # what runs the graphs (runtime/sessions.py) and, for OpenVINO, in which precision (runtime/openvino_engine.py)
 ENGINES = ("onnxruntime", "openvino")
 COMPUTE_CHOICES = ("auto", "fp32", "bf16")  # auto: bf16 where the CPU has bf16 matrix units, else fp32
-MAX_IMAGE_PIXELS = 50_000_000  # ~ 8k x 6k; far beyond any model input (SAM 3: 1008^2), refuse rather than thrash
 APP_NO_PATCH_MODES = ("zero", "drop")  # S_app of a proposal with no valid patch: 0 (SAM-6D) or cue dropped
 SAM3_SCORE_THRESHOLD = 0.5  # SAM 3 reference: keep queries with sigmoid(logit) * sigmoid(presence) > 0.5
 PROMPT_SETS = ("generic", "generic+colour", "generic+top1", "generic+top1+colour", "full")
@@ -49,7 +49,7 @@ class DetectorConfig:
     descriptor_batch: int = 16
     compute_all_cues: bool = False  # also compute cues whose weight is 0 (analysis; slower)
     max_image_pixels: int = MAX_IMAGE_PIXELS
-    union_prompts: bool = True  # decode identical (normalised) phrases once: Q is a set (paper Sec. 3.2)
+    union_prompts: bool = True  # decode prompts with identical text features + mask once: Q is a set (paper Sec. 3.2)
     app_no_patch: str = "zero"  # proposal without a valid patch: S_app = 0 (SAM-6D) | "drop" the cue (see scoring)
     # random-weight bundles: set score_threshold on the first image so ~K queries per prompt pass
     # (runtime/calibration.py; same rule as clon bench). None: keep score_threshold (real weights: 0.5)

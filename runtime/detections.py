@@ -6,7 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clon.artifacts.bop_results import mask_to_rle
+from clon.artifacts.bop_results import mask_to_rle, rle_to_mask
+from clon.display import printable
+from clon.errors import ClonError
 
 TIMING_KEYS = (
     "preprocess",
@@ -22,17 +24,29 @@ TIMING_KEYS = (
 )
 
 
-@dataclass
+class DetectionsFormatError(ClonError):
+    """A detections answer (``to_json``'s format, e.g. from ``clon serve``) that is malformed."""
+
+
+class MasksMissingError(ClonError):
+    """Masks were asked of detections that carry none (a client call without ``with_masks=True``)."""
+
+
+@dataclass(repr=False, eq=False)
 class Detections:
     """Matched proposals of one image, sorted by descending final score.
 
     ``object_ids`` are BOP object ids (``category_id``); per-cue scores are those of the assigned
     object (NaN where a cue was unavailable, e.g. geometry without depth); ``prompt_ids`` is the
     prompt provenance (index into ``prompt_texts``), metadata only.
+
+    It behaves as a sequence of detection records: ``len(dets)``, ``dets[i]`` and ``for d in dets``
+    give the ``to_records`` dicts (plus ``mask``, bool [H,W] or None), so code written for the
+    client's record lists keeps working; ``print(dets)`` shows a table (``table()``).
     """
 
     boxes_xyxy: np.ndarray  # float32 [N,4] pixels
-    masks: np.ndarray  # bool [N,H,W]
+    masks: np.ndarray | None  # bool [N,H,W]; None: not transferred (``DetectionClient.detect`` without masks)
     scores: np.ndarray  # float32 [N] S_final(p, c*)
     object_ids: np.ndarray  # int64 [N]
     object_names: list[str]
@@ -52,6 +66,63 @@ class Detections:
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
+
+    def __getitem__(self, i):
+        """``dets[i]``: detection record ``i`` (best first; negative indices count from the end); a slice
+        gives a list of records, as a list would."""
+        if isinstance(i, slice):
+            return [self.record(k) for k in range(len(self))[i]]
+        try:
+            k = range(len(self))[i]
+        except TypeError:
+            raise TypeError(f"Detections indices must be integers or slices, not {type(i).__name__}") from None
+        except IndexError:
+            raise IndexError(f"detection index {i} out of range ({len(self)} detections)") from None
+        return self.record(k)
+
+    def __iter__(self):
+        return (self.record(k) for k in range(len(self)))
+
+    def __repr__(self) -> str:
+        h, w = self.image_hw
+        return (f"Detections({len(self)} detections, image {w}x{h}, source={self.source!r}, "
+                f"random_weights={bool(self.random_weights)})")
+
+    def __str__(self) -> str:
+        return self.table()
+
+    def record(self, i: int) -> dict:
+        """Detection ``i`` as a ``to_records`` dict plus its ``mask`` (bool [H,W] view, or None)."""
+        r = self._record(i)
+        r["mask"] = None if self.masks is None else self.masks[i]
+        return r
+
+    def table(self) -> str:
+        """One header line (count and the labels that apply) and one row per detection: name, score and
+        box (x0 y0 x1 y1 pixels). Names go through ``printable``: they come from bundles."""
+        head = f"{len(self)} detection{'' if len(self) == 1 else 's'}"
+        if self.random_weights:
+            head += " - RANDOM WEIGHTS: these detections are meaningless"
+        if self.source != "sam3":
+            head += f" (proposals: {printable(self.source)})"
+        if self.calibration:
+            head += f" (calibrated SAM 3 threshold {self.calibration.get('threshold', float('nan')):.3g})"
+        if not len(self):
+            return head
+        names = [printable(n, limit=40) for n in self.object_names]
+        width = max(4, *(len(n) for n in names))
+        lines = [head, f"  {'#':>3}  {'name':<{width}}  {'score':>6}  box x0,y0,x1,y1 (px)"]
+        for k in range(len(self)):
+            x0, y0, x1, y1 = (float(v) for v in self.boxes_xyxy[k])
+            lines.append(f"  {k:>3}  {names[k]:<{width}}  {float(self.scores[k]):6.3f}  "
+                         f"{x0:.0f},{y0:.0f},{x1:.0f},{y1:.0f}")
+        return "\n".join(lines)
+
+    def _masks_or_raise(self, what: str) -> np.ndarray:
+        if self.masks is None:
+            raise MasksMissingError(f"{what} needs masks, and these detections carry none (ask the detection "
+                                    "server for them: DetectionClient.detect(..., with_masks=True))")
+        return self.masks
 
     @classmethod
     def empty(cls, image_hw: tuple[int, int], **kw) -> "Detections":
@@ -79,21 +150,25 @@ class Detections:
         0.9/0.95 IoU thresholds on objects below ~20/40 px."""
         return [float(b[0]), float(b[1]), max(float(b[2] - b[0]) - 1.0, 0.0), max(float(b[3] - b[1]) - 1.0, 0.0)]
 
+    def _record(self, i: int) -> dict:
+        return {
+            "category_id": int(self.object_ids[i]),
+            "name": self.object_names[i],
+            "bbox": self._xywh(self.boxes_xyxy[i]),
+            "score": float(self.scores[i]),
+            "cues": {k: (None if not np.isfinite(v) else float(v)) for k, v in (("sem", self.s_sem[i]), ("app", self.s_app[i]), ("geo", self.s_geo[i]))},
+            "proposal_score": float(self.proposal_scores[i]),
+            "prompt": self.prompt_texts[int(self.prompt_ids[i])] if 0 <= int(self.prompt_ids[i]) < len(self.prompt_texts) else None,
+        }
+
     def to_records(self, with_masks: bool = False) -> list[dict]:
-        """[{category_id, name, bbox [x,y,w,h], score, ...}] — what the client/robot use."""
+        """[{category_id, name, bbox [x,y,w,h], score, ...}] — what the client/robot use (JSON-ready)."""
+        masks = self._masks_or_raise("to_records(with_masks=True)") if with_masks and len(self) else None
         out = []
         for i in range(len(self)):
-            r = {
-                "category_id": int(self.object_ids[i]),
-                "name": self.object_names[i],
-                "bbox": self._xywh(self.boxes_xyxy[i]),
-                "score": float(self.scores[i]),
-                "cues": {k: (None if not np.isfinite(v) else float(v)) for k, v in (("sem", self.s_sem[i]), ("app", self.s_app[i]), ("geo", self.s_geo[i]))},
-                "proposal_score": float(self.proposal_scores[i]),
-                "prompt": self.prompt_texts[int(self.prompt_ids[i])] if 0 <= int(self.prompt_ids[i]) < len(self.prompt_texts) else None,
-            }
-            if with_masks:
-                r["segmentation"] = mask_to_rle(self.masks[i])
+            r = self._record(i)
+            if masks is not None:
+                r["segmentation"] = mask_to_rle(masks[i])
             out.append(r)
         return out
 
@@ -101,6 +176,7 @@ class Detections:
         """BOP detection results: {scene_id, image_id, category_id, bbox xywh (BOP convention, see
         ``_bop_xywh``), score, time, segmentation RLE}."""
         t = self.time_s if time_s is None else float(time_s)
+        masks = self._masks_or_raise("BOP results (segmentation)") if len(self) else None
         return [
             {
                 "scene_id": int(scene_id),
@@ -109,7 +185,7 @@ class Detections:
                 "bbox": self._bop_xywh(self.boxes_xyxy[i]),
                 "score": float(self.scores[i]),
                 "time": t,
-                "segmentation": mask_to_rle(self.masks[i]),
+                "segmentation": mask_to_rle(masks[i]),
             }
             for i in range(len(self))
         ]
@@ -129,3 +205,108 @@ class Detections:
             "weights": [float(w) for w in self.weights],
             "image_size": [int(self.image_hw[1]), int(self.image_hw[0])],
         }
+
+    @classmethod
+    def from_json(cls, answer: object, where: str = "detections") -> "Detections":
+        """The inverse of ``to_json`` (what ``DetectionClient.detect`` gets from ``clon serve``), checked
+        field by field: a malformed answer is a ``DetectionsFormatError`` naming the field, and decoded
+        masks are bounded by ``MAX_MASK_BYTES``. Masks are None when the answer has no segmentations."""
+        return _from_json(answer, where)
+
+
+MAX_MASK_BYTES = 1 << 30  # decoded masks of one answer: 120 full-frame masks of a 3840x2160 image
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def _check_rle(seg, hw: tuple[int, int], bad) -> dict:
+    from clon.artifacts.bop_results import rle_string_counts
+
+    if not isinstance(seg, dict) or list(seg.get("size", [])) != [hw[0], hw[1]]:
+        raise bad(f"'segmentation' must be RLE {{counts, size}} of the image size {[hw[0], hw[1]]}, got "
+                  f"size {seg.get('size') if isinstance(seg, dict) else type(seg).__name__}")
+    c = seg.get("counts")
+    try:
+        runs = rle_string_counts(c) if isinstance(c, str) else np.asarray(c, dtype=np.int64) if isinstance(c, list) else None
+    except (ValueError, TypeError, OverflowError):
+        runs = None
+    if runs is None or runs.ndim != 1 or (runs.size and runs.min() < 0) or int(runs.sum()) != hw[0] * hw[1]:
+        raise bad(f"'segmentation.counts' is not a COCO RLE of {hw[0]}x{hw[1]} pixels")
+    return seg
+
+
+def _from_json(a: object, where: str) -> Detections:
+    def bad(msg: str) -> DetectionsFormatError:
+        return DetectionsFormatError(f"{where}: {msg}")
+
+    if not isinstance(a, dict):
+        raise bad(f"expected a JSON object, got {type(a).__name__}")
+    recs, size = a.get("detections"), a.get("image_size")
+    if not isinstance(recs, list):
+        raise bad(f"'detections' must be a list, got {type(recs).__name__}")
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
+        raise bad(f"'image_size' must be [width, height] positive ints, got {size!r:.60}")
+    hw = (int(size[1]), int(size[0]))
+    if not isinstance(a.get("random_weights"), bool):
+        raise bad(f"'random_weights' must be true or false, got {a.get('random_weights')!r:.40}")
+    source, cal = a.get("source", "sam3"), a.get("calibration")
+    if not isinstance(source, str) or not (cal is None or isinstance(cal, dict)):
+        raise bad("'source' must be a string and 'calibration' an object or null")
+    timings, counts, weights = a.get("timings", {}), a.get("counts", {}), a.get("weights", [1.0, 0.0, 0.0])
+    if not (isinstance(timings, dict) and all(isinstance(k, str) and _number(v) for k, v in timings.items())):
+        raise bad("'timings' must map stage names to seconds")
+    if not (isinstance(counts, dict) and all(isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) for k, v in counts.items())):
+        raise bad("'counts' must map names to integers")
+    if not (isinstance(weights, list) and len(weights) == 3 and all(_number(v) for v in weights)):
+        raise bad(f"'weights' must be 3 numbers [w_sem, w_app, w_geo], got {weights!r:.60}")
+    with_masks = bool(recs) and isinstance(recs[0], dict) and "segmentation" in recs[0]
+    if with_masks and len(recs) * hw[0] * hw[1] > MAX_MASK_BYTES:
+        raise bad(f"{len(recs)} masks of {hw[1]}x{hw[0]} px exceed {MAX_MASK_BYTES >> 20} MiB decoded; refused")
+    boxes, scores, ids, names, cues, pscores, pids, masks = [], [], [], [], [], [], [], []
+    prompts: list[str] = []
+    for i, r in enumerate(recs):
+        def bad_i(msg: str, i=i) -> DetectionsFormatError:
+            return bad(f"detection {i}: {msg}")
+
+        if not isinstance(r, dict):
+            raise bad_i(f"expected an object, got {type(r).__name__}")
+        b, oid, name = r.get("bbox"), r.get("category_id"), r.get("name")
+        if not (isinstance(b, list) and len(b) == 4 and all(_number(v) for v in b) and b[2] >= 0 and b[3] >= 0):
+            raise bad_i(f"'bbox' must be [x, y, w, h] finite numbers with w, h >= 0, got {b!r:.60}")
+        if not (isinstance(oid, int) and not isinstance(oid, bool)) or not isinstance(name, str):
+            raise bad_i("'category_id' must be an int and 'name' a string")
+        if not _number(r.get("score")) or not _number(r.get("proposal_score", 0.0)):
+            raise bad_i(f"'score' must be a finite number, got {r.get('score')!r:.40}")
+        c = r.get("cues") or {}
+        if not isinstance(c, dict) or not all(c.get(k) is None or _number(c.get(k)) for k in ("sem", "app", "geo")):
+            raise bad_i("'cues' must map sem/app/geo to numbers or null")
+        prompt = r.get("prompt")
+        if prompt is not None and not isinstance(prompt, str):
+            raise bad_i("'prompt' must be a string or null")
+        if ("segmentation" in r) != with_masks:
+            raise bad_i("'segmentation' must be given for every detection or for none")
+        if with_masks:
+            masks.append(rle_to_mask(_check_rle(r["segmentation"], hw, bad_i)))
+        if prompt is not None and prompt not in prompts:
+            prompts.append(prompt)
+        boxes.append([b[0], b[1], b[0] + b[2], b[1] + b[3]])
+        scores.append(r["score"])
+        ids.append(oid)
+        names.append(name)
+        cues.append([np.nan if c.get(k) is None else c[k] for k in ("sem", "app", "geo")])
+        pscores.append(r.get("proposal_score", np.nan))
+        pids.append(-1 if prompt is None else prompts.index(prompt))
+    f32 = lambda v: np.asarray(v, np.float32)  # noqa: E731
+    cue_arr = f32(cues).reshape(-1, 3)
+    return Detections(
+        boxes_xyxy=f32(boxes).reshape(-1, 4),
+        masks=(np.stack(masks) if masks else np.zeros((0, *hw), bool)) if with_masks or not recs else None,
+        scores=f32(scores), object_ids=np.asarray(ids, np.int64), object_names=names,
+        s_sem=cue_arr[:, 0].copy(), s_app=cue_arr[:, 1].copy(), s_geo=cue_arr[:, 2].copy(),
+        proposal_scores=f32(pscores), prompt_ids=np.asarray(pids, np.int32), prompt_texts=prompts,
+        timings={k: float(v) for k, v in timings.items()}, counts={k: int(v) for k, v in counts.items()},
+        weights=tuple(float(w) for w in weights), random_weights=a["random_weights"], image_hw=hw, source=source,
+        calibration=dict(cal) if cal else None,
+    )

@@ -11,6 +11,7 @@ Every threshold is a named field of ``DetectorConfig`` with the paper/reference 
 
 from __future__ import annotations
 
+import hashlib
 import sys
 import time
 from dataclasses import dataclass
@@ -54,19 +55,38 @@ def select_prompts(prompts: Sequence[PromptEntry], prompt_set: str) -> np.ndarra
     return np.array(sorted(keep), dtype=np.int64)
 
 
-def normalise_phrase(text: str) -> str:
-    """The form under which two phrases are the same prompt: case-folded, single-spaced."""
-    return " ".join(text.casefold().split())
+def decoder_input_keys(features: np.ndarray, mask: np.ndarray) -> list[bytes]:
+    """One key per prompt row: the SHA-256 of its text features and attention mask, dtype and shape
+    included, i.e. of exactly what the SAM 3 decoder and mask head are fed for that prompt."""
+    features, mask = np.ascontiguousarray(features), np.ascontiguousarray(mask)
+    keys = []
+    for f, m in zip(features, mask):
+        h = hashlib.sha256(f"{f.dtype.str}{f.shape}{m.dtype.str}{m.shape}".encode())
+        h.update(f.tobytes())
+        h.update(m.tobytes())
+        keys.append(h.digest())
+    return keys
 
 
-def union_prompt_ids(prompts: Sequence[PromptEntry], ids: np.ndarray) -> np.ndarray:
-    """``ids`` with each phrase kept once (first occurrence): Q = T_gen U (union of L_c) is a set, and
-    SAM 3 proposals are class-agnostic, so a phrase two objects share is decoded once and its proposals
-    are scored against every object anyway."""
-    seen: set[str] = set()
+def union_prompt_ids(ids: np.ndarray, keys: Sequence[bytes]) -> np.ndarray:
+    """``ids`` with each distinct prompt kept once (first occurrence): Q = T_gen U (union of L_c) is a set,
+    and SAM 3 proposals are class-agnostic, so a prompt two objects share is decoded once and its
+    proposals are scored against every object anyway.
+
+    Two prompts are the same when the model sees the same thing: ``keys`` (``decoder_input_keys``) of
+    their rows of the bundle's prompt features and mask, byte for byte. The bundle stores those rows,
+    the text graph's output, and not the token ids, so they are the decoder's actual input: the same
+    input gives the same output, and decoding once is lossless by construction. Phrases the tokenizer
+    maps to the same ids and mask (the same text-graph input) get the same rows and merge: SAM 3's CLIP
+    tokenizer lower-cases and collapses spaces, so "Red  Disc" and "red disc" merge there, while a
+    byte-level BPE without that normalizer gives them other ids, other features, and keeps them apart."""
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    if len(ids) and (ids.min() < 0 or ids.max() >= len(keys)):
+        return ids  # an id with no prompt row: left for the proposer's range check to name
+    seen: set[bytes] = set()
     keep = []
     for i in ids:
-        key = normalise_phrase(prompts[int(i)].text)
+        key = keys[int(i)]
         if key not in seen:
             seen.add(key)
             keep.append(int(i))
@@ -152,6 +172,7 @@ class Detector:
         self.weights = resolve_weights(self.config.weights, bundle.manifest)
         self.random_weights = bool(getattr(bundle, "random_weights", False))
         self._extra_prompt_ids: list[int] = []
+        self._input_keys: list[bytes] = []  # per prompt row, see _decoder_input_keys
         self._text_encoder = None
         self.source = proposal_source_label(proposal_source)
         self.calibration: dict | None = None  # set on the first image when config.kept_per_prompt is
@@ -182,7 +203,19 @@ class Detector:
         """Prompts decoded for every image: the ablation's selection plus phrases added at run time."""
         base = select_prompts(self.prompts[: len(self.prompts) - len(self._extra_prompt_ids)], self.config.prompt_set)
         ids = np.concatenate([base, np.asarray(self._extra_prompt_ids, dtype=np.int64)])
-        return union_prompt_ids(self.prompts, ids) if self.config.union_prompts else ids
+        return union_prompt_ids(ids, self._decoder_input_keys()) if self.config.union_prompts else ids
+
+    def _decoder_input_keys(self) -> list[bytes]:
+        """``decoder_input_keys`` of the proposer's prompt rows, hashed once per row (rows are only
+        appended). No SAM 3 proposer: no rows, nothing is decoded, so nothing to merge."""
+        feats = getattr(self.proposer, "prompt_features", None)
+        mask = getattr(self.proposer, "prompt_mask", None)
+        if feats is None or mask is None:
+            return []
+        if len(self._input_keys) < len(feats):
+            n = len(self._input_keys)
+            self._input_keys += decoder_input_keys(feats[n:], mask[n:])
+        return self._input_keys
 
     def add_prompt(self, text: str, obj_id: int = GENERIC_OBJECT_ID) -> int:
         """Add a phrase at run time (robot side), embedded with the bundle's text graph + tokenizer.

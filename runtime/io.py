@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.decode_check import (decode_checked, image_file_size, image_header, max_encoded_bytes,  # noqa: F401 (re-exported)
+                               read_encoded, read_npy)
 from clon.errors import ClonError
 from clon.runtime.config import MAX_IMAGE_PIXELS
 
@@ -69,44 +71,28 @@ def check_rgb(rgb, name: str = "image", max_pixels: int = MAX_IMAGE_PIXELS) -> n
     return np.ascontiguousarray(rgb)
 
 
-def max_encoded_bytes(max_pixels: int = MAX_IMAGE_PIXELS) -> int:
-    """Largest image file worth reading: an uncompressed 16-bit RGBA image at the pixel limit, plus 16 MiB of metadata."""
-    return int(max_pixels) * 8 + (1 << 24)
-
-
 def read_image(path: str | os.PathLike, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
     """Read an image file as RGB uint8 [H,W,3] (conversions: see the module docstring).
 
     Files are as hostile as request bodies: the same header pre-check as ``decode_image_bytes``.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: image file not found")
-    size = path.stat().st_size
-    if size == 0:
-        raise InputError(f"{path}: image file is empty (0 bytes)")
-    if size > max_encoded_bytes(max_pixels):
-        raise InputError(f"{path}: image file of {size} bytes is larger than any image within the "
-                         f"{max_pixels / 1e6:.0f} MP limit can be ({max_encoded_bytes(max_pixels)} bytes)")
-    return decode_image_bytes(path.read_bytes(), str(path), max_pixels)
+    return decode_image_bytes(read_encoded(path, InputError, max_pixels), str(path), max_pixels)
+
+
+def image_size(path: str | os.PathLike, max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[int, int]:
+    """(height, width) of an image file from its header alone: what its depth map must match."""
+    return image_file_size(path, InputError, max_pixels)
 
 
 def decode_image_bytes(data: bytes, name: str = "request image", max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
     """Encoded PNG/JPEG/TIFF/BMP/WebP bytes -> RGB uint8 [H,W,3]; the one decode path (``read_image`` uses it).
 
     The declared size, channels and bit depth are checked from the header before OpenCV decodes
-    anything (``clon.runtime.safe_decode``); formats without a header check are refused.
+    anything (``clon.decode_check``); formats without a header check are refused.
     """
     import cv2
 
-    from clon.runtime.safe_decode import check_image_header, image_header
-
-    if not len(data):
-        raise InputError(f"{name}: empty image (0 bytes)")
-    check_image_header(image_header(data, name), name, max_pixels)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"{name}: not a readable image (corrupt or unsupported format)")
+    img = decode_checked(data, name, cv2.IMREAD_UNCHANGED, InputError, max_pixels)
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
@@ -156,40 +142,34 @@ def read_depth(path: str | os.PathLike, image_hw: tuple[int, int], depth_scale: 
 
     uint16 PNG/TIFF: ``mm = value * depth_scale`` (BOP; ``depth_scale`` defaults to 1.0, i.e. the
     file is in mm). ``.npy``: a float/int array whose unit must be given with ``units`` ('mm' or 'm').
-    An 8-bit or colour depth image is refused (it cannot hold metric depth).
+    An 8-bit or colour depth image is refused (it cannot hold metric depth). The size, channels and
+    dtype are checked from the file's header against the image before anything is decoded.
     """
     import cv2
 
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: depth file not found")
-    if path.stat().st_size == 0:
-        raise InputError(f"{path}: depth file is empty (0 bytes)")
     if units not in (None, "mm", "m"):
         raise InputError(f"depth units must be 'mm' or 'm', got {units!r}")
+    scale = 1.0 if depth_scale is None else depth_scale
+    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.integer, np.floating)) or not math.isfinite(scale) or scale <= 0:
+        raise InputError(f"{path}: depth_scale must be a positive number, got {depth_scale!r}")
+    unit = 1000.0 if units == "m" else 1.0
     if path.suffix.lower() == ".npy":
-        try:
-            d = np.load(path, allow_pickle=False)
-        except Exception as exc:
-            raise InputError(f"{path}: not a readable .npy array ({exc})") from None
         if units is None:
             raise InputError(f"{path}: a .npy depth map needs its unit: pass depth units 'mm' or 'm'")
-        d = np.asarray(d, dtype=np.float32) * (1000.0 if units == "m" else 1.0)
-        if depth_scale is not None:
-            d = d * float(depth_scale)
-        return check_depth(d, image_hw, name=str(path))
-    raw = cv2.imdecode(np.fromfile(str(path), dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputError(f"{path}: not a readable depth image (corrupt or unsupported format)")
-    if raw.ndim != 2:
-        raise InputError(f"{path}: depth image must be single-channel, got shape {raw.shape}")
-    if raw.dtype == np.uint8:
+        d = read_npy(path, InputError, max_pixels=MAX_IMAGE_PIXELS, hw=tuple(image_hw), what="depth")
+        return check_depth(d.astype(np.float32) * np.float32(unit * float(scale)), image_hw, name=str(path))
+    data = read_encoded(path, InputError, what="depth")
+    hdr = image_header(data, str(path), InputError)
+    if hdr.channels != 1:
+        raise InputError(f"{path}: depth image must be single-channel, its {hdr.fmt} header declares {hdr.channels} channels")
+    if hdr.bits == 8:
         raise InputError(f"{path}: 8-bit depth image cannot hold metric depth; expected uint16 (BOP: value * depth_scale = mm) or float")
-    scale = 1.0 if depth_scale is None else float(depth_scale)
-    if not math.isfinite(scale) or scale <= 0:
-        raise InputError(f"{path}: depth_scale must be a positive number, got {depth_scale!r}")
-    d = raw.astype(np.float32) * scale * (1000.0 if units == "m" else 1.0)
-    return check_depth(d, image_hw, name=str(path))
+    raw = decode_checked(data, str(path), cv2.IMREAD_UNCHANGED, InputError, channels=(1, 1), max_bits=32,
+                         hw=tuple(image_hw), what="depth")
+    if raw.ndim != 2 or raw.dtype == np.uint8:
+        raise InputError(f"{path}: depth image decodes to {raw.dtype} {list(raw.shape)}; expected a single-channel uint16 or float map")
+    return check_depth(raw.astype(np.float32) * np.float32(float(scale) * unit), image_hw, name=str(path))
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -31,13 +31,14 @@ does it per image); nothing here re-validates them.
 from __future__ import annotations
 
 import functools
-import json
 import math
 
 import numba
 import numpy as np
 
-from clon.artifacts.manifest import DESCRIPTOR_SIZE, DescriptorPreprocessing, Sam3Preprocessing, parse_descriptor_prep
+from clon.artifacts.manifest import (
+    DESCRIPTOR_SIZE, DescriptorPreprocessing, Sam3Preprocessing, load_json_member, parse_descriptor_prep,
+)
 
 PATCH_VALID_COVERAGE = 0.5  # SAM-6D: a patch counts when more than half of it is object
 
@@ -173,12 +174,16 @@ def preprocess(rgb: np.ndarray, prep: Sam3Preprocessing = Sam3Preprocessing()) -
 
 def descriptor_prep_from_graph(session) -> DescriptorPreprocessing:
     """The descriptor graph's constants from its ONNX metadata (``clon.preprocessing``, written by the
-    exporter), validated like the manifest's; defaults where the graph has none."""
+    exporter), validated like the manifest's; defaults where the graph has none. Metadata that is there
+    but unreadable (bad JSON, a key twice, nesting past the recursion limit) is a BundleError: crops of
+    guessed sizes would give descriptors that silently match nothing."""
     try:
         raw = session.get_modelmeta().custom_metadata_map.get("clon.preprocessing")
-        p = json.loads(raw) if raw else {}
-    except (ValueError, RuntimeError):
-        p = {}
+    except RuntimeError:  # a session without ONNX metadata
+        raw = None
+    if not raw:
+        return parse_descriptor_prep({}, "descriptor graph metadata")
+    p = load_json_member(raw.encode("utf-8", "surrogatepass"), "descriptor graph", "metadata 'clon.preprocessing'")
     return parse_descriptor_prep(p, "descriptor graph metadata")
 
 

@@ -15,24 +15,37 @@ input or a malformed/negative Content-Length, 404, 405 with ``Allow``, 408 too s
 chunked body, 413 too large, 415 unknown type), 503 when busy, 500 (with the message) for a bug. The server keeps serving after
 every error. Detection runs one request at a time (one set of ORT sessions).
 
-Memory and time are bounded (``ServerLimits``): at most ``max_body_bytes`` per body and
-``body_budget_bytes`` of bodies in flight; dimensions and dtypes are checked from the image / ``.npy``
-headers before anything is decompressed (``clon.runtime.safe_decode``); at most ``decode_slots``
-requests hold a decoded frame (decode -> detect) at once; each request must arrive within
-``request_timeout`` s (body: plus ``body_min_rate`` bytes/s), so idle and slowloris clients are cut off;
-at most ``max_connections`` connections are served, more get an immediate 503.
+Memory and time are bounded (``ServerLimits``), and one hostile peer cannot take the server from the
+others (a prompt client, one that sends its request as soon as it connects, is always served first):
+
+* a new connection waits in a lobby (one selector thread reads every waiting request head, no thread
+  each) until its request head is complete: its first byte within ``first_byte_timeout`` s, the whole
+  head within ``request_timeout`` s of it (else 408); only then does it take one of ``max_connections``
+  worker threads, so idle and slowloris sockets never hold one;
+* when every worker is taken, a complete head displaces an idle keep-alive connection, else one stalled
+  in its next head, else a body slower than ``body_min_rate`` (from the address holding the most
+  connections first); it waits up to ``admission_timeout`` s, and gets a 503 only when every worker is
+  doing real work all that time;
+* a body must average ``body_min_rate`` bytes/s after a grace of ``request_timeout`` s;
+* at most ``max_body_bytes`` per body and ``body_budget_bytes`` of bodies in memory, charged as the
+  bytes arrive (a body declared but not sent holds nothing); when the budget is full the slowest body
+  in flight is dropped (503) for a faster one; dimensions and dtypes are checked from the image /
+  ``.npy`` headers before anything is decompressed (``clon.runtime.safe_decode``); at most
+  ``decode_slots`` requests hold a decoded frame (decode -> detect) at once.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import re
+import selectors
 import socket
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from io import BufferedReader
@@ -57,13 +70,36 @@ LINGER_S, LINGER_BYTES = 1.0, 4 << 20  # drain after an early error answer so it
 
 @dataclass(frozen=True)
 class ServerLimits:
+    """Every bound on what clients can make the server hold (memory, threads, time); checked here so a
+    bad value is a one-line error, not a server that refuses everything."""
+
     max_body_bytes: int = MAX_BODY_BYTES
-    body_budget_bytes: int = 2 * MAX_BODY_BYTES  # request bodies held in memory at once, all connections
+    body_budget_bytes: int = 2 * MAX_BODY_BYTES  # body bytes held in memory at once, all connections
     decode_slots: int = 2  # requests holding a decoded frame (decode -> detect) at once
-    request_timeout: float = 10.0  # s for an idle keep-alive wait + request line + headers
-    body_min_rate: float = 1 << 20  # bytes/s a client must sustain while sending a body
+    request_timeout: float = 10.0  # s from a request's first byte to the end of its headers; the body's grace
+    body_min_rate: float = 1 << 20  # bytes/s a body must average once its grace is over
     queue_timeout: float = 60.0  # s a request waits for a body budget / decode slot before a 503
-    max_connections: int = 64
+    max_connections: int = 64  # connections being served, one worker thread each
+    first_byte_timeout: float = 2.0  # s from connecting (or the last answer) to a request's first byte
+    max_waiting: int = 256  # connected, request head not complete: held by one selector thread, not a worker each
+    admission_timeout: float = 2.0  # s a complete request head waits for a worker before a 503
+
+    @property
+    def first_byte_s(self) -> float:
+        """The first-byte wait: never longer than the whole header deadline."""
+        return min(self.first_byte_timeout, self.request_timeout)
+
+    def __post_init__(self):
+        for name in ("max_body_bytes", "body_budget_bytes", "decode_slots", "max_connections", "max_waiting"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ClonError(f"server limit {name}: expected an integer >= 1, got {v!r}")
+        for name in ("request_timeout", "body_min_rate", "queue_timeout", "first_byte_timeout", "admission_timeout"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ClonError(f"server limit {name}: expected a finite number > 0, got {v!r}")
+        if self.body_budget_bytes < self.max_body_bytes:
+            raise ClonError(f"server limit body_budget_bytes: expected >= max_body_bytes ({self.max_body_bytes}), got {self.body_budget_bytes}")
 
 
 class HttpError(Exception):
@@ -73,40 +109,374 @@ class HttpError(Exception):
         self.headers = headers or {}
 
 
-class ByteBudget:
-    """A counting semaphore over bytes: bodies reserve their Content-Length before being read."""
+class Displaced(Exception):
+    """This connection was closed to make room for a prompter client (the server was full)."""
 
-    def __init__(self, total: int):
-        self.total, self.used = int(total), 0
+
+# What a served connection is doing; only the first three may be displaced (``displaceable``).
+IDLE, HEADERS, BODY, BUSY = "idle", "headers", "body", "busy"
+STALL_S = 0.2  # a prompt client's headers (or first body bytes) arrive within this after its first byte
+BODY_CHUNK = 64 << 10  # body bytes charged to the budget per read
+
+
+@dataclass(eq=False)
+class Conn:
+    """One served connection: its phase and progress decide whether a newcomer may displace it."""
+
+    sock: socket.socket
+    addr: str
+    phase: str = HEADERS  # a connection gets a worker once its request head has arrived
+    since: float = 0.0  # monotonic time the phase began
+    received: int = 0  # body bytes so far (phase BODY)
+    held: int = 0  # body bytes charged to the budget
+    displaced: str = ""  # why, once displaced
+
+    def body_rate(self, now: float) -> float:
+        """Bytes/s so far; a body younger than ``STALL_S`` is presumed prompt (infinitely fast)."""
+        age = now - self.since
+        return math.inf if age < STALL_S else self.received / age
+
+
+def displaceable(conns: list[Conn], now: float, min_rate: float) -> list[Conn]:
+    """Served connections a prompt newcomer may take the place of, first to go first.
+
+    The address holding the most connections goes first (a per-address limit that bites only when the
+    server is full, so clients sharing one address are not refused while there is room); within it idle
+    keep-alive connections (longest idle first), then headers still incomplete after ``STALL_S``
+    (oldest first), then bodies averaging under ``min_rate`` (slowest first). A request being decoded,
+    detected or answered is never displaced.
+    """
+    per_addr: dict[str, int] = {}
+    for c in conns:
+        per_addr[c.addr] = per_addr.get(c.addr, 0) + 1
+    ranked = []
+    for i, c in enumerate(conns):
+        age = now - c.since
+        if c.phase == IDLE:
+            key = (0, -age)
+        elif c.phase == HEADERS and age >= STALL_S:
+            key = (1, -age)
+        elif c.phase == BODY and c.body_rate(now) < min_rate:
+            key = (2, c.body_rate(now))
+        else:
+            continue
+        ranked.append(((-per_addr[c.addr], *key, i), c))
+    return [c for _, c in sorted(ranked, key=lambda t: t[0])]
+
+
+def budget_victim(conns: list[Conn], me: Conn, now: float, min_rate: float) -> Conn | None:
+    """The body in flight to drop when the budget cannot hold ``me``'s next bytes: one averaging under
+    ``min_rate`` and slower than ``me``, from the address with the most bodies in flight, the slowest
+    (two bodies never drop each other; the one dropped is the one making the least use of its bytes)."""
+    bodies = [c for c in conns if c.phase == BODY and c is not me and c.held > 0]
+    per_addr: dict[str, int] = {}
+    for c in bodies:
+        per_addr[c.addr] = per_addr.get(c.addr, 0) + 1
+    mine = me.body_rate(now)
+    slower = [c for c in bodies if c.body_rate(now) < min(mine, min_rate)]
+    return min(slower, key=lambda c: (-per_addr[c.addr], c.body_rate(now)), default=None)
+
+
+class ConnectionTable:
+    """The served connections and the body bytes they hold, under one lock: admission (displacing the
+    least deserving connection when full) and the body budget (charged as bytes arrive)."""
+
+    def __init__(self, limits: ServerLimits):
+        self.limits = limits
+        self.conns: dict[socket.socket, Conn] = {}
+        self.used = 0  # body bytes charged, all connections (displaced ones until their thread lets go)
         self._cond = threading.Condition()
 
-    def acquire(self, n: int, timeout: float) -> bool:
+    def admit(self, sock: socket.socket, addr: str) -> Conn | None:
+        """A worker for a connection that sent its first byte; None when every worker does real work."""
         with self._cond:
-            if not self._cond.wait_for(lambda: self.used + n <= self.total, timeout):
-                return False
-            self.used += n
-            return True
+            now = time.monotonic()
+            if len(self.conns) >= self.limits.max_connections:
+                victims = displaceable(list(self.conns.values()), now, self.limits.body_min_rate)
+                if not victims:
+                    return None
+                self._displace(victims[0], "the server is full and a prompter client was waiting")
+            conn = self.conns[sock] = Conn(sock, addr, since=now)
+            return conn
 
-    def release(self, n: int) -> None:
+    def enter(self, conn: Conn, phase: str) -> None:
         with self._cond:
-            self.used -= n
+            conn.since, conn.received, conn.phase = time.monotonic(), 0, phase
+
+    def leave(self, conn: Conn) -> None:
+        """The connection's thread is done with it: its worker and its body bytes are free."""
+        with self._cond:
+            if self.conns.get(conn.sock) is conn:
+                del self.conns[conn.sock]
+            self.used -= conn.held
+            conn.held = 0
             self._cond.notify_all()
+
+    def charge(self, conn: Conn, n: int, deadline: float) -> None:
+        """Hold ``n`` more body bytes for ``conn``. When the budget is full, drop the slowest body in
+        flight if it is slower than this one, else wait for bytes to be freed (503 at ``deadline``)."""
+        with self._cond:
+            while True:
+                if conn.displaced:
+                    raise Displaced(conn.displaced)
+                if self.used + n <= self.limits.body_budget_bytes:
+                    self.used += n
+                    conn.held += n
+                    return
+                now = time.monotonic()
+                victim = budget_victim(list(self.conns.values()), conn, now, self.limits.body_min_rate)
+                if victim is not None:
+                    self._displace(victim, "the body budget is full and a faster body was waiting")
+                elif now >= deadline:
+                    raise HttpError(503, f"server busy: {self.used} body bytes in flight; retry later", {"Retry-After": "1"})
+                self._cond.wait(max(0.0, min(deadline - now, 0.5)))
+
+    def refund(self, conn: Conn, n: int) -> None:
+        with self._cond:
+            n = min(n, conn.held)
+            self.used -= n
+            conn.held -= n
+            self._cond.notify_all()
+
+    def _displace(self, conn: Conn, why: str) -> None:
+        """Forget ``conn`` now (its worker goes to the newcomer) and wake its thread: a blocked recv
+        returns b"" after SHUT_RD, the reader then raises ``Displaced``; the write side stays open for
+        the 503."""
+        del self.conns[conn.sock]
+        conn.displaced = why
+        try:
+            conn.sock.shutdown(socket.SHUT_RD)
+        except OSError:
+            pass
+        self._cond.notify_all()
+
+
+MAX_HEAD_BYTES = 64 << 10  # a request head read in the lobby; a longer one is left to a worker (414/431)
+HEAD_ENDS = (b"\r\n\r\n", b"\n\n")  # RFC 9112 2.2: a bare LF line end is accepted, as http.client does
+
+
+@dataclass(eq=False)
+class Waiting:
+    """A connection in the lobby: what it sent so far and by when the rest must come."""
+
+    addr: str
+    deadline: float
+    head: bytearray = field(default_factory=bytearray)
+    ready_since: float | None = None  # the head is complete: waiting for a worker since then
+
+    def head_complete(self) -> bool:
+        return len(self.head) >= MAX_HEAD_BYTES or any(end in self.head for end in HEAD_ENDS)
+
+
+class Lobby:
+    """Connections that have not sent a whole request head yet, read by one selector thread instead
+    of a worker each; a connection gets a worker (``dispatch``) only once its head is complete (or
+    at EOF), so an idle or slowloris client never holds one. Deadlines: the first byte within
+    ``first_byte_s``, the whole head within ``request_timeout`` of it (else 408); a complete head waits
+    at most ``admission_timeout`` for a worker, in arrival order (else 503). Past ``max_waiting``, the
+    oldest incomplete connection of the address with the most waiting is closed. Closures are logged
+    as one summary line at most every ``REPORT_S`` s."""
+
+    REPORT_S = 10.0
+
+    def __init__(self, limits: ServerLimits, dispatch, refuse, say):
+        self.limits, self.dispatch, self.refuse, self.say = limits, dispatch, refuse, say
+        self.waiting: dict[socket.socket, Waiting] = {}  # arrival order
+        self.ready: collections.deque[socket.socket] = collections.deque()  # complete heads, arrival order
+        self.selector = selectors.DefaultSelector()
+        self._new: collections.deque = collections.deque()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self.selector.register(self._wake_r, selectors.EVENT_READ)
+        self._stop = threading.Event()
+        self._closed, self._last_report = 0, time.monotonic()
+        self.thread = threading.Thread(target=self._run, name="clon-serve-lobby", daemon=True)
+        self.thread.start()
+
+    def add(self, sock: socket.socket, addr: str) -> None:
+        self._new.append((sock, addr))
+        self.wake()
+
+    def wake(self) -> None:
+        """From any thread: a connection arrived or a worker is free."""
+        try:
+            self._wake_w.send(b"x")
+        except OSError:  # buffer full (a wake-up is pending anyway) or closed
+            pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self.wake()
+        self.thread.join(5)
+        for sock in list(self.waiting):
+            self._drop(sock, count=False)
+        while self._new:
+            _close(self._new.popleft()[0])
+        self.selector.close()
+        self._wake_r.close()
+        self._wake_w.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._step()
+            except Exception as exc:  # a bug must not stop admissions: one line, go on
+                self.say(f"clon serve: lobby error: {type(exc).__name__}: {exc}")
+                time.sleep(0.05)
+
+    def _step(self) -> None:
+        while self._new:
+            sock, addr = self._new.popleft()
+            sock.setblocking(False)
+            self.waiting[sock] = Waiting(addr, time.monotonic() + self.limits.first_byte_s)
+            self.selector.register(sock, selectors.EVENT_READ)
+            if len(self.waiting) > self.limits.max_waiting:
+                self._drop(self._most_waiting_oldest())
+        self._admit()
+        for key, _ in self.selector.select(self._wait_s()):
+            if key.fileobj is self._wake_r:
+                try:
+                    self._wake_r.recv(4096)
+                except OSError:
+                    pass
+            elif key.fileobj in self.waiting:
+                self._read(key.fileobj)
+        self._admit()
+        self._expire(time.monotonic())
+
+    def _wait_s(self) -> float:
+        if self.ready:
+            return 0.05  # workers become displaceable with time (``STALL_S``): look again soon
+        first = next((w for w in self.waiting.values() if w.ready_since is None), None)
+        return 1.0 if first is None else min(1.0, max(0.0, first.deadline - time.monotonic()))
+
+    def _read(self, sock: socket.socket) -> None:
+        w = self.waiting[sock]
+        try:
+            data = sock.recv(MAX_HEAD_BYTES - len(w.head))
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data and not w.head:  # closed before sending anything
+            self._drop(sock, count=False)
+            return
+        if not w.head:
+            w.deadline = time.monotonic() + self.limits.request_timeout
+        w.head += data
+        if not data or w.head_complete():  # EOF with a partial head: a worker answers what is there
+            self.selector.unregister(sock)
+            w.ready_since = time.monotonic()
+            self.ready.append(sock)
+
+    def _admit(self) -> None:
+        """Complete heads get workers in arrival order; 503 to those that waited too long."""
+        now = time.monotonic()
+        while self.ready:
+            sock = self.ready[0]
+            w = self.waiting[sock]
+            if now - w.ready_since > self.limits.admission_timeout:
+                self.ready.popleft()
+                del self.waiting[sock]
+                self.refuse(sock)
+                continue
+            if not self.dispatch(sock, w.addr, bytes(w.head)):
+                return
+            self.ready.popleft()
+            del self.waiting[sock]
+
+    def _expire(self, now: float) -> None:
+        for sock, w in list(self.waiting.items()):
+            if w.ready_since is None and w.deadline <= now:
+                if w.head:
+                    _send_quietly(sock, _json_answer(408, f"request head not received within {self.limits.request_timeout:g} s"))
+                self._drop(sock)
+        self._report(now)
+
+    def _most_waiting_oldest(self) -> socket.socket:
+        incomplete = [(s, w) for s, w in self.waiting.items() if w.ready_since is None] or list(self.waiting.items())
+        per_addr: dict[str, int] = {}
+        for _, w in incomplete:
+            per_addr[w.addr] = per_addr.get(w.addr, 0) + 1
+        top = max(per_addr.values())
+        return next(s for s, w in incomplete if per_addr[w.addr] == top)
+
+    def _drop(self, sock: socket.socket, count: bool = True) -> None:
+        w = self.waiting.pop(sock, None)
+        if w is not None and w.ready_since is not None:
+            self.ready.remove(sock)
+        try:
+            self.selector.unregister(sock)
+        except (KeyError, ValueError):
+            pass
+        _close(sock)
+        self._closed += count
+
+    def _report(self, now: float) -> None:
+        if self._closed and now - self._last_report >= self.REPORT_S:
+            self.say(f"clon serve: {self._closed} connection(s) closed in the lobby (no request head within "
+                     f"{self.limits.first_byte_s:g} s of connecting / {self.limits.request_timeout:g} s of the first byte, or too many waiting) in the last {now - self._last_report:.0f} s")
+            self._closed, self._last_report = 0, now
+
+
+def _json_answer(status: int, message: str, headers: dict | None = None) -> bytes:
+    """A whole HTTP/1.1 error answer (JSON body, connection closed), for a connection without a worker."""
+    body = json.dumps({"error": message, "status": status}).encode()
+    extra = "".join(f"{k}: {v}\r\n" for k, v in (headers or {}).items())
+    head = (f"HTTP/1.1 {status} {HTTPStatus(status).phrase}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n{extra}Connection: close\r\n\r\n")
+    return head.encode() + body
+
+
+def _send_quietly(sock: socket.socket, data: bytes) -> None:
+    """Best effort, never blocking the lobby: an answer this small fits the socket's send buffer."""
+    try:
+        sock.setblocking(False)
+        sock.send(data)
+    except OSError:
+        pass
+
+
+def _close(sock: socket.socket) -> None:
+    try:
+        sock.close()
+    except OSError:
+        pass
 
 
 class DeadlineIO(socket.SocketIO):
-    """Raw socket reader that gives up once the current request's deadline has passed (slowloris)."""
+    """Raw socket reader of one served connection: gives up once the current deadline has passed
+    (slowloris), starts the header deadline at an idle connection's first byte, and stops once the
+    connection was displaced."""
 
-    def __init__(self, sock: socket.socket, idle_timeout: float):
+    def __init__(self, sock: socket.socket, conn: Conn, table: ConnectionTable, limits: ServerLimits, head: bytes = b""):
         super().__init__(sock, "rb")
-        self.sock, self.idle_timeout, self.deadline = sock, idle_timeout, None
+        self.sock, self.conn, self.table, self.limits, self.deadline = sock, conn, table, limits, None
+        self.head = memoryview(head)  # what the lobby already read: returned first
 
     def readinto(self, b):
+        if self.head:
+            n = min(len(b), len(self.head))
+            b[:n], self.head = self.head[:n], self.head[n:]
+            return n
+        if self.conn.displaced:
+            raise Displaced(self.conn.displaced)
         if self.deadline is not None:
             left = self.deadline - time.monotonic()
             if left <= 0:
                 raise TimeoutError("client did not send the request in time")
-            self.sock.settimeout(min(left, self.idle_timeout))
-        return super().readinto(b)
+            self.sock.settimeout(min(left, self.limits.request_timeout))
+        n = super().readinto(b)
+        if self.conn.displaced:
+            raise Displaced(self.conn.displaced)
+        if n and self.conn.phase == IDLE:
+            self.first_byte()
+        return n
+
+    def first_byte(self) -> None:
+        self.table.enter(self.conn, HEADERS)
+        self.deadline = time.monotonic() + self.limits.request_timeout
 
 
 NPZ_ARRAYS = ("rgb", "depth_mm", "K")
@@ -195,7 +565,6 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
     limits = limits or ServerLimits(max_body_bytes=max_body_bytes, body_budget_bytes=max(2 * max_body_bytes, max_body_bytes))
     lock = threading.Lock()  # one set of ORT sessions
     slots = threading.BoundedSemaphore(limits.decode_slots)
-    budget = ByteBudget(max(limits.body_budget_bytes, limits.max_body_bytes))
     max_pixels = int(detector.config.max_image_pixels)
     say = log or (lambda m: print(m, file=sys.stderr))
 
@@ -207,10 +576,12 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
 
         def setup(self):
             super().setup()
+            self.table: ConnectionTable = self.server.table
+            self.conn, head = self.server.conn_of[self.request]
             self.rfile.close()  # replaced by a reader that enforces the request deadline
-            self.reader = DeadlineIO(self.connection, limits.request_timeout)
+            self.reader = DeadlineIO(self.connection, self.conn, self.table, limits, head)
             self.rfile = BufferedReader(self.reader)
-            self.linger = False
+            self.linger, self.answered = False, 0
 
         def finish(self):
             super().finish()
@@ -224,10 +595,16 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
         # ------------------------------------------------------------------ one request, bounded
 
         def handle_one_request(self):
-            self.reader.deadline = time.monotonic() + limits.request_timeout
+            if self.answered:  # keep-alive: wait for the next request's first byte (the first one's came with the connection)
+                self.table.enter(self.conn, IDLE)
+                self.reader.deadline = time.monotonic() + limits.first_byte_s
+            else:
+                self.reader.deadline = time.monotonic() + limits.request_timeout
             self.command, self.request_version = None, self.default_request_version
             try:
                 self.raw_requestline = self.rfile.readline(65537)
+                if self.conn.phase == IDLE and self.raw_requestline:  # pipelined: already buffered
+                    self.reader.first_byte()
                 if len(self.raw_requestline) > 65536:
                     self.requestline, self.command = "", ""
                     return self.send_error(HTTPStatus.REQUEST_URI_TOO_LONG)
@@ -236,16 +613,31 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
                     return
                 if not self.parse_request():
                     return
+                self.table.enter(self.conn, BUSY)
                 getattr(self, "do_" + self.command, self._not_allowed)()
                 self.wfile.flush()
             except TimeoutError:
-                say(f"clon serve: {self.address_string()}: client too slow or idle for {limits.request_timeout:g} s; connection closed")
+                idle = self.conn.phase == IDLE
+                limit = limits.first_byte_s if idle else limits.request_timeout
+                say(f"clon serve: {self.address_string()}: client too slow or idle for {limit:g} s ({self.conn.phase}); connection closed")
                 self._timed_out()
+            except Displaced as exc:
+                say(f"clon serve: {self.address_string()}: {self.conn.phase} connection closed: {exc}")
+                self._displaced(str(exc))
             except DISCONNECTS as exc:
                 say(f"clon serve: {self.address_string()}: client disconnected ({type(exc).__name__})")
                 self.close_connection = True
             finally:
                 self.reader.deadline = None
+                self.answered += 1
+
+        def _displaced(self, why: str) -> None:
+            self.close_connection = True
+            if self.conn.phase != IDLE:  # a request was under way: tell the client (best effort)
+                try:
+                    self._error(503, f"server busy: connection closed because {why}; retry later", {"Retry-After": "1"})
+                except (OSError, ValueError):
+                    pass
 
         def _timed_out(self) -> None:
             self.close_connection = True
@@ -313,7 +705,7 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
                 self._error(exc.status, str(exc), exc.headers)
             except ClonError as exc:
                 self._error(400, str(exc))
-            except (TimeoutError, *DISCONNECTS):
+            except (TimeoutError, Displaced, *DISCONNECTS):
                 raise
             except MemoryError:
                 say("clon serve: out of memory while handling a request")
@@ -323,21 +715,21 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
                 self._error(500, f"internal error: {type(exc).__name__}: {exc}")
 
         def _detect(self, n: int, ctype: str, query: dict) -> dict:
-            if not budget.acquire(n, limits.queue_timeout):
-                raise HttpError(503, f"server busy: {budget.used} body bytes in flight; retry later", {"Retry-After": "1"})
             try:
-                body = self._read_body(n)
+                chunks = self._read_body(n)
                 if not slots.acquire(timeout=limits.queue_timeout):
                     raise HttpError(503, f"server busy: {limits.decode_slots} requests decoding; retry later", {"Retry-After": "1"})
             except BaseException:
-                budget.release(n)
+                self.table.refund(self.conn, self.conn.held)
                 raise
             try:
-                try:
+                try:  # joined under a decode slot: the transient second copy is bounded like a decoded frame
+                    body = b"".join(chunks)
+                    chunks.clear()
                     rgb, depth, K = self._decode(body, ctype)
                 finally:
-                    del body
-                    budget.release(n)
+                    chunks = body = None
+                    self.table.refund(self.conn, self.conn.held)
                 t0 = time.perf_counter()
                 with lock:
                     dets = detector(rgb, depth_mm=depth, K=K)
@@ -348,12 +740,27 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
             out["server_time"] = time.perf_counter() - t0
             return out
 
-        def _read_body(self, n: int) -> bytes:
-            self.reader.deadline = time.monotonic() + limits.request_timeout + n / limits.body_min_rate
-            body = self.rfile.read(n)
-            if len(body) != n:
-                raise HttpError(400, f"request body ended after {len(body)} of {n} bytes (Content-Length)")
-            return body
+        def _read_body(self, n: int) -> list[bytes]:
+            """The body's bytes, charged to the budget as they arrive (a body declared but not sent holds
+            nothing). The client must average ``body_min_rate`` after a grace of ``request_timeout``;
+            time spent waiting for the budget is the server's, not counted against it."""
+            self.table.enter(self.conn, BODY)
+            start, chunks, got = time.monotonic(), [], 0
+            while got < n:
+                want = min(BODY_CHUNK, n - got)
+                t0 = time.monotonic()
+                self.table.charge(self.conn, want, t0 + limits.queue_timeout)
+                start += time.monotonic() - t0
+                self.reader.deadline = start + limits.request_timeout + got / limits.body_min_rate
+                data = self.rfile.read1(want)
+                self.table.refund(self.conn, want - len(data))
+                if not data:
+                    raise HttpError(400, f"request body ended after {got} of {n} bytes (Content-Length)")
+                chunks.append(data)
+                got += len(data)
+                self.conn.received = got
+            self.table.enter(self.conn, BUSY)
+            return chunks
 
         @staticmethod
         def _decode(body: bytes, ctype: str):
@@ -365,41 +772,57 @@ def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limit
 
 
 class DetectionHTTPServer(ThreadingHTTPServer):
-    """Threading server with a connection cap and one-line error logs (never a traceback)."""
+    """Threading server whose workers go to prompt clients (``Lobby`` -> ``ConnectionTable.admit``), with
+    one-line error logs (never a traceback)."""
 
     daemon_threads = True
     request_queue_size = 128  # listen() backlog: bursts of clients are queued, not dropped
 
-    def __init__(self, address, handler, max_connections: int, log=None):
+    def __init__(self, address, handler, limits: ServerLimits, log=None):
         super().__init__(address, handler)
-        self.connections = threading.BoundedSemaphore(max_connections)
         self.say = log or (lambda m: print(m, file=sys.stderr))
+        self.table = ConnectionTable(limits)
+        self.conn_of: dict[socket.socket, tuple[Conn, bytes]] = {}
+        self.lobby = Lobby(limits, self._dispatch, self._refuse, self.say)
 
     def process_request(self, request, client_address):
-        if not self.connections.acquire(blocking=False):
-            self._refuse(request)
-            return
+        """Accepted: wait in the lobby for a whole request head, without a thread."""
+        self.lobby.add(request, client_address[0])
+
+    def _dispatch(self, request, addr: str, head: bytes) -> bool:
+        """A worker for a complete request head, displacing a less deserving connection when all are
+        taken; False (the head keeps waiting) when every worker is doing real work."""
+        conn = self.table.admit(request, addr)
+        if conn is None:
+            return False
+        self.conn_of[request] = (conn, head)
         try:
-            super().process_request(request, client_address)
-        except BaseException:
-            self.connections.release()
-            raise
+            request.setblocking(True)
+            super().process_request(request, (addr, 0))
+        except BaseException as exc:  # no thread could be started: give the worker back
+            self._release(request)
+            self.shutdown_request(request)
+            self.say(f"clon serve: {addr}: cannot start a worker: {type(exc).__name__}: {exc}")
+        return True
 
     def process_request_thread(self, request, client_address):
         try:
             super().process_request_thread(request, client_address)
         finally:
-            self.connections.release()
+            self._release(request)
+
+    def _release(self, request) -> None:
+        entry = self.conn_of.pop(request, None)
+        if entry is not None:
+            self.table.leave(entry[0])
+            self.lobby.wake()  # a worker is free: admit the next complete head
+
+    def server_close(self):
+        self.lobby.close()
+        super().server_close()
 
     def _refuse(self, request) -> None:
-        body = json.dumps({"error": "server busy: too many connections; retry later", "status": 503}).encode()
-        head = (f"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\nContent-Length: {len(body)}\r\n"
-                "Retry-After: 1\r\nConnection: close\r\n\r\n").encode()
-        try:
-            request.settimeout(0.5)
-            request.sendall(head + body)
-        except OSError:
-            pass
+        _send_quietly(request, _json_answer(503, "server busy: every connection is in use; retry later", {"Retry-After": "1"}))
         self.shutdown_request(request)
 
     def handle_error(self, request, client_address):
@@ -412,6 +835,6 @@ def make_server(detector, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, ma
     """Bind (port 0 = any free port; read ``server.server_address``) without starting to serve."""
     limits = limits or ServerLimits(max_body_bytes=max_body_bytes, body_budget_bytes=2 * max_body_bytes)
     try:
-        return DetectionHTTPServer((host, port), make_handler(detector, limits.max_body_bytes, log, limits), limits.max_connections, log)
+        return DetectionHTTPServer((host, port), make_handler(detector, limits.max_body_bytes, log, limits), limits, log)
     except OSError as exc:
         raise ClonError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None

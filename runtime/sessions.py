@@ -12,6 +12,7 @@ from pathlib import Path
 
 import onnxruntime as ort
 
+from clon.artifacts.manifest import TEXT_LEN, BundleError
 from clon.errors import ClonError
 from clon.runtime.config import COMPUTE_CHOICES, ENGINES
 
@@ -173,13 +174,60 @@ def make_session(model: str | os.PathLike | bytes, options: SessionOptions | Non
 
 def bundle_session(bundle, graph: str, options: SessionOptions | None = None) -> ort.InferenceSession:
     """A session of one of ``bundle``'s graphs, refused unless its input/output names are the contract's
-    (a graph swapped for another one fails here, not with a shape error mid-detection)."""
+    and its static dimensions agree with the manifest and the arrays (a graph swapped for another one,
+    or arrays of another export, fail here, not with a shape error mid-detection)."""
     session = make_session(bundle.graph_path(graph), options)
     spec = bundle.manifest.graphs[graph]
     got = (tuple(i.name for i in session.get_inputs()), tuple(o.name for o in session.get_outputs()))
     if got != (spec.inputs, spec.outputs):
-        from clon.artifacts.bundle import BundleError
-
         raise BundleError(f"{bundle.path}: graph {graph!r} ({spec.member}) has signature {list(got[0])} -> {list(got[1])}, "
                           f"expected {list(spec.inputs)} -> {list(spec.outputs)}")
+    check_graph_dims(bundle, graph, session)
     return session
+
+
+def expected_dims(bundle, graph: str) -> dict[tuple[str, str], tuple[tuple[int | None, str], ...]]:
+    """{(input|output, tensor): ((size or None for any, where the size comes from), ...)} per axis, of the
+    tensors of ``graph`` whose sizes the bundle fixes: the crop/image sides of the preprocessing blocks,
+    the descriptor channels D (= the template descriptors'), the text length and the prompt features' D."""
+    m = bundle.manifest
+    if graph == "dinov3":
+        s, n = m.descriptor.size, m.descriptor.grid ** 2
+        side = (s, "preprocessing.dinov3.size")
+        dim = (int(bundle.array_shapes()["template_cls"][-1]), "the template descriptors' channels (template_cls)")
+        return {("input", "pixel_values"): ((None, ""), (3, "RGB"), side, side),
+                ("output", "cls_token"): ((None, ""), dim),
+                ("output", "patch_tokens"): ((None, ""), (n, "the patch grid of preprocessing.dinov3 size/patch"), dim)}
+    if graph == "sam3_vision":
+        side = (m.sam3.size, "preprocessing.sam3.size")
+        return {("input", "pixel_values"): ((None, ""), (3, "RGB"), side, side)}
+    if graph not in ("sam3_text", "sam3_decoder", "sam3_mask"):
+        return {}
+    shapes = bundle.array_shapes()
+    length = (TEXT_LEN, "the text length")
+    features = (None, "")
+    if "prompt_features" in shapes:
+        features = (int(shapes["prompt_features"][-1]), "the prompt_features channels of the bundle's arrays")
+    if graph == "sam3_text":
+        return {("input", "input_ids"): ((None, ""), length), ("input", "attention_mask"): ((None, ""), length),
+                ("output", "text_features"): ((None, ""), length, features)}
+    return {("input", "text_features"): ((None, ""), length, features), ("input", "text_mask"): ((None, ""), length)}
+
+
+def check_graph_dims(bundle, graph: str, session) -> None:
+    """Refuse a graph whose declared static sizes differ from what the bundle feeds it or expects of it.
+    Symbolic (dynamic) axes are left to the run (the descriptor compares its outputs with the manifest
+    on every run, ``DescriptorExtractor.run``)."""
+    args = {("input", a.name): a for a in session.get_inputs()} | {("output", a.name): a for a in session.get_outputs()}
+    for (kind, name), want in expected_dims(bundle, graph).items():
+        arg = args.get((kind, name))
+        shape = list(getattr(arg, "shape", None) or [])
+        if not shape:
+            continue  # rank unknown: nothing declared to compare
+        if len(shape) != len(want):
+            raise BundleError(f"{bundle.path}: graph {graph!r} {kind} {name!r} has {len(shape)} axes {shape}, "
+                              f"expected {len(want)}")
+        for axis, (got, (size, source)) in enumerate(zip(shape, want)):
+            if size is not None and isinstance(got, int) and not isinstance(got, bool) and got > 0 and got != size:
+                raise BundleError(f"{bundle.path}: graph {graph!r} {kind} {name!r} axis {axis} is {got}, but "
+                                  f"{source} is {size}: the graph and the manifest/arrays come from different exports")

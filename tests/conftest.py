@@ -49,3 +49,28 @@ def tiny_sessions(tiny_export):
 
     opts = SessionOptions(threads=2)
     return {name: make_session(path, opts) for name, path in tiny_export.graphs.items()}
+
+
+def _header_only_png(w: int, h: int, colour: int = 0, bits: int = 16) -> bytes:
+    """A PNG that declares w x h and holds no pixel data: what a decompression bomb looks like to a
+    header check (colour 0 = grey, 2 = RGB; bits 8 or 16)."""
+    import zlib
+
+    ihdr = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([bits, colour, 0, 0, 0])
+    chunk = lambda kind, data: len(data).to_bytes(4, "big") + kind + data + zlib.crc32(kind + data).to_bytes(4, "big")  # noqa: E731
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
+
+
+@pytest.fixture
+def header_only_png():
+    return _header_only_png
+
+
+@pytest.fixture
+def no_decode(monkeypatch):
+    """Fail the test if anything reaches OpenCV's decoder or numpy's .npy loader."""
+    import cv2
+    import numpy as np
+
+    for mod, name in ((cv2, "imdecode"), (cv2, "imread"), (np, "load"), (np, "fromfile")):
+        monkeypatch.setattr(mod, name, lambda *a, _n=name, **k: pytest.fail(f"{_n} called before the header was checked"))

@@ -4,7 +4,9 @@ The README's fenced ``bash``/``console`` blocks (continuation lines joined, comm
 "Two commands" table are extracted; each command is either in :data:`RUN` (run in README order in one
 temp folder, as ``python -m clon ...`` of this checkout, and must exit 0) or in :data:`NOT_RUN` with its
 reason. A README command in neither fails the test, so the README cannot drift from the CLI again. The
-Python API snippet runs too, in the same folder, after the commands that write its inputs.
+Python API snippet runs too, in the same folder, after the commands that write its inputs. The detect, eval
+and ablate lines must report detections (the random bundle needs their ``--kept-per-prompt``), and
+``make demo``'s command runs twice in one folder (:func:`test_demo_runs_twice_in_one_folder`).
 
 Substitutions (the only edits made to a README line): a hub checkpoint is not reachable here, so that
 export line is not run (the ``--random-tiny`` line before it is); ``clon synth`` renders
@@ -17,6 +19,7 @@ import json
 import os
 import re
 import shlex
+import shutil
 import socket
 import subprocess
 import sys
@@ -25,6 +28,8 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+
+from clon.fileio import loads_json_strict
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -35,13 +40,13 @@ RUN = {
     "clon export objects/ --random-tiny --out objects.clon": "run",
     "clon bundle inspect objects.clon": "run",
     "clon synth --models objects/models --out data/ --scenes 2 --images-per-scene 3 --seed 0": "run",
-    "clon detect --bundle objects.clon data/test/000001/rgb/000000.png --out dets.json --viz viz/": "run",
+    "clon detect --bundle objects.clon data/test/000001/rgb/000000.png --out dets.json --viz viz/ --kept-per-prompt 10": "run",
     "clon detect --bundle objects.clon data/test/000001/rgb/000000.png --depth data/test/000001/depth/000000.png "
-    "--camera data/test/000001/scene_camera.json --out dets_rgbd.json": "run",
-    "clon eval --bundle objects.clon --dataset data/ --out eval/": "run",
-    "clon ablate --study prompts --bundle objects.clon --dataset data/ --out ablate/": "run",
+    "--camera data/test/000001/scene_camera.json --out dets_rgbd.json --kept-per-prompt 10": "run",
+    "clon eval --bundle objects.clon --dataset data/ --out eval/ --kept-per-prompt 10": "run",
+    "clon ablate --study prompts --bundle objects.clon --dataset data/ --out ablate/ --kept-per-prompt 10": "run",
     "clon serve --bundle objects.clon --port 8765": "serve",
-    # about a minute and a half on 2 busy cores by itself (tests/test_bench_smoke.py runs a smaller plan fully)
+    # 4.7 min measured on 2 shared cores (tests/benchmarks/test_latency_smoke.py runs a smaller plan fully)
     "clon bench --random-tiny --out bench/": "help",
     "clon robot pick --sim --object duck --place 0.30 0.10 --dry-run": "run",
     "clon robot pick --sim --object box --place 0.33 0.10 --dry-run": "run",
@@ -52,7 +57,10 @@ RUN = {
     "clon robot sim-bus": "help",
 }
 NOT_RUN = {
-    "make demo": "sets up ./.venv and runs the whole demo (minutes); CI runs `make test`",
+    "make demo": "sets up ./.venv and runs the whole demo (minutes); CI runs `make test`, and "
+                 "test_demo_runs_twice_in_one_folder below runs the demo's command twice",
+    "make demo DEMO=dir": "the same as `make demo` into another folder",
+    "make clean-demo": "would delete this checkout's demo/ (tests/clon/test_demo.py tests what a re-run removes)",
     "make test": "is the test suite itself",
     "clon export objects/ --sam3 facebook/sam3 --dinov3 facebook/dinov3-vitl16-pretrain-lvd1689m --out objects.clon":
         "needs hub access to the SAM 3 / DINOv3 checkpoints (the --random-tiny line runs instead)",
@@ -151,11 +159,17 @@ def test_readme_command_runs(command, workspace):
         return
     proc = _clon(argv, workspace)
     assert proc.returncode == 0, f"{command}\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
+    if argv[0] == "detect":  # --kept-per-prompt: the random bundle's lines detect something for eval/ablate to score
+        dets = loads_json_strict((workspace / argv[argv.index("--out") + 1]).read_text())
+        assert isinstance(dets, list) and len(dets) > 0, f"{command}: 0 detections\n{proc.stdout[-2000:]}"
     if argv[0] in ("eval", "ablate"):  # a random-weight bundle: every output says so
         outs = [p for p in (workspace / argv[argv.index("--out") + 1]).glob("*.json") if p.name.startswith(("scores_", "ablation_"))]
         assert outs
         for out in outs:
-            assert any("random weights" in label for label in json.loads(out.read_text())["labels"]), out
+            report = json.loads(out.read_text())
+            assert any("random weights" in label for label in report["labels"]), out
+            n_dets = [report["bbox"]["n_dets"]] if argv[0] == "eval" else [r["n_dets"] for r in report["rows"]]
+            assert all(n > 0 for n in n_dets), f"{out}: detections per run {n_dets}"
 
 
 def test_readme_python_snippet_runs(workspace):
@@ -168,3 +182,33 @@ def test_readme_python_snippet_runs(workspace):
         proc = subprocess.run([sys.executable, "-c", code + "\nprint('snippet ok', type(records).__name__)"], cwd=workspace,
                               capture_output=True, text=True, timeout=300, env={**os.environ})
         assert proc.returncode == 0 and "snippet ok list" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_demo_runs_twice_in_one_folder(workspace, tmp_path):
+    """`make demo` twice in a row (its command, ``clon demo --out DIR``): the second run passes in the first's
+    folder, reuses the onboarded objects and both bundles (their inputs are unchanged), and leaves nothing of
+    the first run's other options behind.
+
+    Kept short for CI: the objects are copied from the README's ``clon onboard --sample pybullet`` above
+    (the demo runs that same command, which resumes them), and the robot pick is skipped (it writes nothing
+    into the folder; the README's pick lines above run it)."""
+    from clon.artifacts.bundle import read_bundle
+
+    out = tmp_path / "demo"
+    if (workspace / "objects").is_dir():
+        shutil.copytree(workspace / "objects", out / "objects")
+    runs, shas = [], []
+    for images in ("2", "1"):
+        proc = _clon(["demo", "--out", str(out), "--images-per-scene", images, "--skip-robot"], tmp_path, timeout=900)
+        assert proc.returncode == 0, f"demo run {len(runs) + 1}:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+        runs.append(proc)
+        shas.append([read_bundle(out / p).manifest_sha256 for p in ("objects.clon", "oracle/oracle.clon")])
+        assert len(loads_json_strict((out / "detections.json").read_text())) > 0
+    second = runs[1].stdout
+    assert "holds an earlier demo run" in second and "(0 rendered, 5 reused)" in second, second[-3000:]
+    assert "objects.clon reused" in second and "oracle.clon reused" in second and shas[0] == shas[1]
+    for viz in ("sam3", "oracle"):  # the second run's one image only: the first run's second overlay is gone
+        assert sorted(p.name for p in (out / "viz" / viz).glob("*.png")) == ["000001_000000.png"], viz
+    record = loads_json_strict((out / "eval" / "work_oracle" / "run.json").read_text())
+    assert record["bundle_sha256"] == read_bundle(out / "oracle" / "oracle.clon").manifest_sha256
+    assert (out / ".clon-demo").is_file()

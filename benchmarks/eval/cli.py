@@ -11,9 +11,11 @@ import re
 import sys
 from pathlib import Path
 
+from clon import cli_args
 from clon.runtime.config import PROMPT_SETS, WEIGHT_MODES
 
 STUDIES = ("prompts", "weights", "grid")
+MAX_WORKERS = 4096  # Ray actors of a remote cluster; each holds a bundle's sessions
 
 
 def register(sub) -> None:
@@ -54,12 +56,16 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="eval_out", help="output folder (default eval_out)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="shard images over Ray: a local cluster, or ADDRESS (e.g. ray://host:10001)")
-    p.add_argument("--workers", type=int, default=None, help="Ray actors (default: the cluster's CPUs)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per process/actor")
+    p.add_argument("--workers", type=cli_args.positive_int(MAX_WORKERS), default=None,
+                   help=f"Ray actors (default: the cluster's CPUs; a local cluster: at most {cli_args.THREADS_PER_CORE} x the cores)")
+    p.add_argument("--threads", type=cli_args.threads(), default=None, help="onnxruntime threads per process/actor")
     p.add_argument("--no-depth", action="store_true", help="RGB only (geometry cue dropped)")
+    p.add_argument("--kept-per-prompt", type=cli_args.positive_float(1e4), default=None, metavar="K",
+                   help="calibrate the SAM 3 score threshold on the first image each process runs so ~K queries per "
+                        "prompt pass (for random-weight bundles, whose scores never reach 0.5; default off)")
     p.add_argument("--oracle", action="store_true",
                    help="pipeline check: GT visible masks + distractors replace SAM 3 proposals (not a result)")
-    p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N target images")
+    p.add_argument("--max-images", type=cli_args.positive_int(cli_args.MAX_ID), default=None, help="evaluate only the first N target images")
     p.add_argument("--restart", action="store_true",
                    help="discard the per-image results an earlier run left in --out and run every image again "
                         "(needed when the bundle, detector settings or dataset selection changed)")
@@ -70,6 +76,15 @@ def _dataset_tag(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9]", "", name) or "dataset"
 
 
+def _check_workers(args) -> None:
+    """A local Ray cluster starts one process per actor on this machine: the thread bound applies to them too."""
+    if args.ray == "local" and args.workers is not None and args.workers > cli_args.max_threads():
+        from clon.errors import ClonError
+
+        raise ClonError(f"--workers {args.workers}: a local Ray cluster runs at most {cli_args.max_threads()} actors "
+                        f"({cli_args.THREADS_PER_CORE} x the {cli_args.cores()} cores; each holds a bundle's sessions)")
+
+
 def _setup(args):
     from clon.artifacts import bop_dataset
     from clon.benchmarks.eval import evaluation as ev
@@ -77,6 +92,7 @@ def _setup(args):
     from clon.fileio import check_output_dir
 
     check_output_dir(args.out, "--out")
+    _check_workers(args)
     split = RunSpec.split if args.split is None else args.split
     ds = bop_dataset.BopDataset(args.dataset, split)
     images = ds.target_images(args.targets)
@@ -109,20 +125,31 @@ def cmd_eval(args) -> int:
     res_path = out / bop_results.results_filename(args.method, tag, spec.split)
     if args.results:
         records = bop_results.read_results(args.results)
+        labels = ev.read_results_labels(args.results, len(records))  # a results file's labels live in its sidecar
+        for w in labels["warnings"]:
+            print(f"clon: warning: {w}", file=sys.stderr)
+        if labels["sidecar"]:
+            print(f"labels: {labels['sidecar']} (random weights: {'yes' if labels['random_weights'] else 'no'}, "
+                  f"oracle proposals: {'yes' if labels['oracle'] else 'no'})")
     else:
         if not args.bundle:
             raise ClonError("clon eval: give --bundle BUNDLE.clon to run, or --results FILE.json to evaluate")
         spec.config = detector_config(args)
         records = _run(spec, es, out / f"work_{args.method}", args)
         bop_results.write_results(res_path, records)
-        print(f"results: {res_path} ({len(records)} detections)")
+        kept = (spec.config or {}).get("kept_per_prompt")  # each worker calibrates its own threshold on its first image
+        labels = {"random_weights": ev.bundle_random_weights(args.bundle), "oracle": bool(args.oracle),
+                  "calibration": {"kept_per_prompt": kept} if kept else None, "sidecar": None}
+        meta = ev.write_results_labels(res_path, labels["random_weights"], labels["oracle"], str(args.bundle),
+                                       len(es.images), len(records), spec.config, labels["calibration"])
+        print(f"results: {res_path} ({len(records)} detections; labels: {meta})")
     import warnings
 
-    random_weights = None if args.results else ev.bundle_random_weights(args.bundle)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # shown below, once, without a stack location
         rep = ev.evaluate(es, records, method=args.method, bbox_type=args.bbox_type, keep_ignore=not args.stock_ignore,
-                          random_weights=random_weights, oracle=bool(args.oracle and not args.results))
+                          random_weights=labels["random_weights"], oracle=labels["oracle"],
+                          calibration=labels["calibration"], source_known=labels["random_weights"] is not None)
     for w in rep.warnings:
         print(f"clon: warning: {w}", file=sys.stderr)
     skipped: list[str] = []
@@ -140,7 +167,12 @@ def detector_config(args) -> dict:
 
     d = DetectorConfig()
     return {"prompt_set": d.prompt_set if args.prompt_set is None else args.prompt_set,
-            "weights": d.weights if args.weights is None else parse_weights(args.weights)}
+            "weights": d.weights if args.weights is None else parse_weights(args.weights), **calibration_config(args)}
+
+
+def calibration_config(args) -> dict:
+    """``kept_per_prompt`` only when given, so the run record of a run without it is unchanged."""
+    return {} if args.kept_per_prompt is None else {"kept_per_prompt": args.kept_per_prompt}
 
 
 def cmd_ablate(args) -> int:
@@ -150,6 +182,7 @@ def cmd_ablate(args) -> int:
     if not args.bundle:
         raise ClonError("clon ablate: --bundle BUNDLE.clon is required")
     ds, es, spec = _setup(args)
+    spec.config = calibration_config(args)
     out = Path(args.out)
     from clon.benchmarks.eval import evaluation as ev
 

@@ -44,9 +44,61 @@ RANDOM_WEIGHTS_LABEL = "random weights: the detections mean nothing (the data pa
 ORACLE_LABEL = "oracle proposals: rendered GT masks + distractors replace SAM 3 (a pipeline check, not a result)"
 
 
+UNKNOWN_SOURCE_LABEL = ("source unknown: the results file has no .meta.json sidecar (`clon detect --out` writes one), "
+                        "so whether its models had random weights or its proposals were an oracle is not known")
+
+
 def source_labels(random_weights: bool | None = None, oracle: bool = False) -> list[str]:
     """The labels an evaluation output carries: random weights and/or oracle proposals, when they apply."""
     return ([ORACLE_LABEL] if oracle else []) + ([RANDOM_WEIGHTS_LABEL] if random_weights else [])
+
+
+def calibration_label(calibration: dict | None) -> list[str]:
+    """The label of detections made at a calibrated SAM 3 threshold (``runtime/calibration.py``)."""
+    if not calibration:
+        return []
+    thr = calibration.get("threshold")
+    at = f" ({thr:.4g})" if isinstance(thr, (int, float)) and not isinstance(thr, bool) else ""
+    return [f"calibrated threshold: SAM 3's score threshold was calibrated{at} to keep "
+            f"~{calibration.get('kept_per_prompt', '?')} queries per prompt, not the reference 0.5"]
+
+
+def read_results_labels(results: str | Path, n_records: int | None = None) -> dict:
+    """Where a BOP results file's detections came from, read from its sidecar ``X.meta.json`` (written
+    by ``clon detect``; ``runtime.cli.meta_path``): {random_weights, oracle, calibration, sidecar,
+    warnings}. A BOP results file is a bare list, so the sidecar is the only place these labels can
+    live. Without one, ``random_weights`` is None (not known) and a warning says so; a malformed one is
+    an ``EvalError`` naming the field."""
+    from clon.fileio import loads_json_strict
+    from clon.runtime.cli import meta_path
+
+    path = meta_path(Path(results))
+    if not path.is_file():
+        return {"random_weights": None, "oracle": False, "calibration": None, "sidecar": None,
+                "warnings": [f"{results}: no labels sidecar {path.name} beside it; where these detections came from "
+                             "(random weights, oracle proposals) is not known, and the report says so"]}
+    try:
+        meta = loads_json_strict(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise EvalError(f"{path}: not a readable JSON labels sidecar ({type(exc).__name__}: {exc})"[:400]) from None
+    if not isinstance(meta, dict):
+        raise EvalError(f"{path}: expected a JSON object (the labels of {Path(results).name}), got {type(meta).__name__}")
+    if not isinstance(meta.get("random_weights"), bool):
+        raise EvalError(f"{path}: 'random_weights' must be true or false, got {meta.get('random_weights')!r:.40}")
+    source, cal = meta.get("source", "sam3"), meta.get("calibration")
+    if not isinstance(source, str):
+        raise EvalError(f"{path}: 'source' must be a string, got {type(source).__name__}")
+    if cal is not None and not isinstance(cal, dict):
+        raise EvalError(f"{path}: 'calibration' must be an object or null, got {type(cal).__name__}")
+    warns = []
+    if meta.get("results") not in (None, Path(results).name):
+        warns.append(f"{path} describes {meta.get('results')!r}, not {Path(results).name!r}: its labels were used")
+    n = meta.get("detections")
+    if n_records is not None and isinstance(n, int) and not isinstance(n, bool) and n != n_records:
+        warns.append(f"{path} records {n} detections, {Path(results).name} holds {n_records}: the results file "
+                     "changed after the run the labels describe")
+    return {"random_weights": meta["random_weights"], "oracle": "oracle" in source.lower(), "calibration": cal,
+            "sidecar": str(path), "warnings": warns}
 
 
 def bundle_random_weights(path: str | Path | None) -> bool | None:
@@ -56,6 +108,19 @@ def bundle_random_weights(path: str | Path | None) -> bool | None:
     from clon.artifacts.bundle import read_bundle
 
     return bool(read_bundle(path).random_weights)
+
+
+def write_results_labels(results: str | Path, random_weights: bool | None, oracle: bool, bundle: str | None,
+                         n_images: int, n_detections: int, config: dict | None = None,
+                         calibration: dict | None = None) -> Path:
+    """The sidecar of a results file ``clon eval`` wrote itself, in ``clon detect``'s format, so an
+    ``eval --results`` of it later is labelled as this run was."""
+    from clon.runtime.cli import meta_path
+
+    return write_json_atomic(meta_path(Path(results)), {
+        "results": Path(results).name, "random_weights": random_weights,
+        "source": "oracle proposals (benchmarks/eval/oracle.py)" if oracle else "sam3", "bundle": bundle,
+        "calibration": calibration, "config": dict(config or {}), "images": int(n_images), "detections": int(n_detections)})
 
 
 def report_title(method: str, dataset: str, oracle: bool = False) -> str:
@@ -123,12 +188,15 @@ class EvalReport:
     visib: list[VisibBin]
     config: dict
     warnings: list[str] = field(default_factory=list)
-    random_weights: bool | None = None  # None: not known (a results file)
+    random_weights: bool | None = None  # None: not known (a results file without its labels sidecar)
     oracle: bool = False
+    calibration: dict | None = None  # the calibrated SAM 3 threshold the detections were made at, if any
+    source_known: bool = True  # False: a results file without a sidecar (labelled "source unknown")
 
     @property
     def labels(self) -> list[str]:
-        return source_labels(self.random_weights, self.oracle)
+        return (source_labels(self.random_weights, self.oracle) + calibration_label(self.calibration)
+                + ([] if self.source_known else [UNKNOWN_SOURCE_LABEL]))
 
     @property
     def title(self) -> str:
@@ -364,10 +432,11 @@ def visib_table(es: EvalSet, records: Sequence[dict], bbox_type: str = "amodal",
 
 def evaluate(es: EvalSet, records: Sequence[dict], method: str = "clon", bbox_type: str = "amodal",
              keep_ignore: bool = True, ann_types: Sequence[str] = ("bbox", "segm"), random_weights: bool | None = None,
-             oracle: bool = False) -> EvalReport:
+             oracle: bool = False, calibration: dict | None = None, source_known: bool = True) -> EvalReport:
     """bbox + segm AP and the visible-fraction table; an empty result set gives AP 0 and a warning.
 
-    ``random_weights`` / ``oracle`` say where ``records`` came from; the report's outputs are labelled with them."""
+    ``random_weights`` / ``oracle`` / ``calibration`` say where ``records`` came from (``source_known``
+    False: nobody said); the report's outputs are labelled with them."""
     records = list(records)
     bop_results.validate_results(records)
     warns = []
@@ -391,7 +460,7 @@ def evaluate(es: EvalSet, records: Sequence[dict], method: str = "clon", bbox_ty
     cfg = {"bbox_type": bbox_type, "keep_ignore": keep_ignore, "ignore_below": bop_dataset.IGNORE_VISIB_FRACT,
            "iou_thrs": [round(float(t), 2) for t in IOU_THRS], "visib_iou": VISIB_IOU}
     return EvalReport(es.name, method, len(es.images), res["bbox"], res["segm"], vis, cfg, warns,
-                      random_weights=random_weights, oracle=oracle)
+                      random_weights=random_weights, oracle=oracle, calibration=calibration, source_known=source_known)
 
 
 def _fmt(v: float | None, pct: bool = False) -> str:

@@ -8,11 +8,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from clon import cli_args
 from clon.benchmarks.latency.constants import (DEFAULT_PATHS, PATH_KINDS, PRECISIONS, TINY_MICRO_SIZES, TINY_PATHS, TINY_PRECISIONS,
                                              TINY_REPEATS, TINY_SIZES)
 from clon.benchmarks.latency.options import BenchOptions
 
 DEFAULT_FRAMES = "640x480,1920x1080,3840x2160,16x5000,5000x16"
+MAX_REPEATS = 10_000  # timed calls per measurement
+MAX_PROMPTS = 10_000  # prompts of the per-prompt reference (the paper's largest set: 33 objects x 6)
+MAX_WORKER_TIMEOUT_S = 7 * 24 * 3600.0
 
 
 def _csv(values) -> str:
@@ -50,29 +54,29 @@ def register(sub) -> None:
     p.add_argument("--paper-sizes", action="store_true",
                    help=f"--random-tiny: the paper's sizes ({_csv(d.sizes)}) and every path, fp32 + int8, instead of the "
                         "one-minute default plan (about 25 min on 2 cores)")
-    p.add_argument("--repeats", type=int, help=f"timed images per size (median and spread reported; default {d.repeats}, "
+    p.add_argument("--repeats", type=cli_args.positive_int(MAX_REPEATS), help=f"timed images per size (median and spread reported; default {d.repeats}, "
                                                f"--random-tiny: {TINY_REPEATS})")
-    p.add_argument("--warmup", type=int, help=f"untimed warm-up images before the first size of each path (default {d.warmup})")
+    p.add_argument("--warmup", type=cli_args.non_negative_int(MAX_REPEATS), help=f"untimed warm-up images before the first size of each path (default {d.warmup})")
     p.add_argument("--paths", help=f"which of {_csv(PATH_KINDS)} to run (default {_csv(DEFAULT_PATHS)}; --random-tiny: {_csv(TINY_PATHS)}; reference-eager = the reference with eager attention, a second row only; openvino = the clon runtime with --engine openvino on the fp32 bundle)")
     p.add_argument("--precisions", help=f"clon variants (random bundles only): {_csv(PRECISIONS)} (default {_csv(d.precisions)}; "
                                         f"--random-tiny: {_csv(TINY_PRECISIONS)})")
-    p.add_argument("--threads", type=int, help="threads for onnxruntime and torch (default: all cores)")
+    p.add_argument("--threads", type=cli_args.threads(), help="threads for onnxruntime and torch (default: all cores)")
     p.add_argument("--provider", help=f"onnxruntime provider(s): cpu, cuda, tensorrt (comma-separated; default {_csv(d.providers)})")
-    p.add_argument("--chunk-size", type=int, help="prompts per decoder call (default: the detector's)")
-    p.add_argument("--kept-per-prompt", type=float,
+    p.add_argument("--chunk-size", type=cli_args.positive_int(256), help="prompts per decoder call (default: the detector's)")
+    p.add_argument("--kept-per-prompt", type=cli_args.positive_float(1e4),
                    help="random weights: calibrate the SAM 3 score threshold to keep this many queries per prompt "
                         f"(default {d.kept_per_prompt:g})")
-    p.add_argument("--score-threshold", type=float, help="fix the SAM 3 score threshold instead (default 0.5 with real weights)")
-    p.add_argument("--reference-prompts", type=int,
+    p.add_argument("--score-threshold", type=cli_args.probability, help="fix the SAM 3 score threshold instead (default 0.5 with real weights)")
+    p.add_argument("--reference-prompts", type=cli_args.positive_int(MAX_PROMPTS),
                    help="run the per-prompt reference on only this many prompts and scale its SAM 3 time by P/N (its cost is linear in P)")
     p.add_argument("--image-size", help=f"synthetic test image WxH (default {d.image_hw[1]}x{d.image_hw[0]})")
     p.add_argument("--out", help=f"output folder for bench.json / bench.md / bench.png (default {d.out})")
     p.add_argument("--workdir", help="keep exported graphs and bundles here and re-use them on the next run")
-    p.add_argument("--seed", type=int, help=f"seed of the random weights and the test image (default {d.seed})")
+    p.add_argument("--seed", type=cli_args.seed, help=f"seed of the random weights and the test image (default {d.seed})")
     p.add_argument("--no-micro", action="store_true", help="skip the NMS / HSV-entropy micro-benchmarks")
     p.add_argument("--micro-sizes", help=f"mask counts for the NMS micro-benchmark (default {_csv(d.micro_sizes)}; "
                                          f"--random-tiny: {_csv(TINY_MICRO_SIZES)})")
-    p.add_argument("--worker-timeout", type=float, help="seconds after which one path's worker is stopped")
+    p.add_argument("--worker-timeout", type=cli_args.positive_float(MAX_WORKER_TIMEOUT_S), help="seconds after which one path's worker is stopped")
     p.set_defaults(func=_cli)
 
     p = sub.add_parser(
@@ -88,7 +92,7 @@ def register(sub) -> None:
     p.add_argument("--entropy", action="store_true", help="HSV entropy (numba vs numpy)")
     p.add_argument("--frames", default=DEFAULT_FRAMES, help="preprocess frame sizes WxH,...")
     p.add_argument("--no-reference", action="store_true", help="skip the dense reference (it takes seconds to a minute per frame)")
-    p.add_argument("--repeats", type=int, default=3, help="timed calls per measurement (median reported)")
+    p.add_argument("--repeats", type=cli_args.positive_int(MAX_REPEATS), default=3, help="timed calls per measurement (median reported)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.set_defaults(func=cmd_micro)
 

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from clon import cli_args
+
 
 def _rss_mb(field: str) -> float:
     for line in Path("/proc/self/status").read_text().splitlines():
@@ -83,12 +85,12 @@ def main(argv=None) -> int:
     ap.add_argument("--random", choices=("tiny", "mid", "full"), default="full", help="model sizes (default full)")
     ap.add_argument("--out", default="/tmp/clon-export-bench", help="where the graphs are written")
     ap.add_argument("--precision", choices=("fp32", "fp16", "int8"), default="fp32")
-    ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
+    ap.add_argument("--threads", type=cli_args.threads(), default=2, help="onnxruntime intra-op threads (default 2)")
     ap.add_argument("--prompts", default="1,4", help="decoder batch sizes to time, comma separated")
     ap.add_argument("--compare-attention", action="store_true",
                     help="also export the decoder with unchunked, unfused attention and compare memory per prompt")
     ap.add_argument("--attention", choices=("fused", "chunked"), default="fused", help="attention of the exported graphs")
-    ap.add_argument("--attn-chunk", type=int, default=None,
+    ap.add_argument("--attn-chunk", type=cli_args.positive_int(1 << 16), default=None,
                     help="query rows per chunk in the DETR encoder self-attention (default: the exporter's 1024)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     args = ap.parse_args(argv)

@@ -20,6 +20,8 @@ import threading
 import time
 from pathlib import Path
 
+from clon import cli_args
+
 
 def _children(pid: int) -> list[int]:
     try:
@@ -52,7 +54,7 @@ def tree_rss_gb(pid: int) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, help="write the steps and peaks as JSON here")
-    ap.add_argument("--interval", type=float, default=0.2, help="seconds between samples (default 0.2)")
+    ap.add_argument("--interval", type=cli_args.positive_float(3600.0), default=0.2, help="seconds between samples (default 0.2)")
     ap.add_argument("--step-prefix", default="[clon export]", help="stderr lines that start a step")
     ap.add_argument("command", nargs=argparse.REMAINDER, help="-- then the command to measure")
     args = ap.parse_args(argv)

@@ -20,6 +20,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from clon import cli_args
+
 STAGES = (  # (label, module, owner attribute or None for a module function, name)
     ("vision", "clon.runtime.proposals", "Sam3Proposer", "encode_image"),
     ("decoder", "clon.runtime.proposals", "Sam3Proposer", "decode"),
@@ -96,7 +98,7 @@ def main(argv=None) -> int:
     ap.add_argument("--image", choices=("noise", "scene"), default="noise",
                     help="uniform noise (worst case) or the benchmark's synthetic RGB-D scene")
     ap.add_argument("--threshold", type=float, default=None, help="SAM 3 score threshold (default: the detector's)")
-    ap.add_argument("--images", type=int, default=1, help="images in a row (default 1: the first image's peak)")
+    ap.add_argument("--images", type=cli_args.positive_int(10_000), default=1, help="images in a row (default 1: the first image's peak)")
     ap.add_argument("--out", type=Path, help="write the result as JSON here")
     args = ap.parse_args(argv)
     if args.images < 1:

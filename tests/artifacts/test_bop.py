@@ -159,3 +159,104 @@ def test_validate_results_rejects_malformed_compressed_rle(counts, msg):
     bop_results.validate_results([_rec(segmentation=good)])
     with pytest.raises(bop_results.BopResultsError, match=r"results entry 1: 'segmentation.counts'.*" + re.escape(msg)):
         bop_results.validate_results([_rec(segmentation=good), _rec(segmentation={"counts": counts, "size": [6, 8]})])
+
+
+# ---------------------------------------------------------------------- image files: header before decode
+
+
+@pytest.mark.parametrize("sub, load, msg", [
+    ("depth/000000.png", lambda ds: ds.load_depth_mm(1, 0), r"depth/000000.png: PNG header declares 20000x20000 = 400.0 MP"),
+    ("mask_visib/000000_000000.png", lambda ds: ds.load_mask(1, 0, 0), r"000000_000000.png: PNG header declares 20000x20000"),
+    ("rgb/000000.png", lambda ds: ds.load_rgb(1, 0), r"rgb/000000.png: PNG header declares 20000x20000"),
+])
+def test_bop_images_declaring_20000x20000_are_refused_before_decoding(tmp_path, no_decode, sub, load, msg, header_only_png):
+    """Old reader: cv2.imread first (4.1 GB and 14 s for a 778 KB depth PNG in `clon eval`)."""
+    root = _tiny_dataset(tmp_path / "toy")
+    (root / "test" / "000001" / sub).write_bytes(header_only_png(20000, 20000, colour=0, bits=16 if "depth" in sub else 8))
+    with pytest.raises(bop_dataset.BopFormatError, match=msg):
+        load(bop_dataset.BopDataset(root))
+
+
+@pytest.mark.parametrize("sub, img, msg", [
+    ("mask_visib/000000_000000.png", np.zeros((5, 8), np.uint8), r"mask is 8x5 px but the image is 8x6 px \(refused before decoding"),
+    ("depth/000000.png", np.zeros((6, 9), np.uint16), r"depth is 9x6 px but the image is 8x6 px"),
+    ("depth/000000.png", np.zeros((6, 8, 3), np.uint16), r"declares 3 channels \(expected 1 for a depth\)"),
+    ("depth/000000.png", np.zeros((6, 8), np.uint8), "decodes to uint8"),
+])
+def test_bop_depth_and_masks_must_be_the_image_size(tmp_path, sub, img, msg):
+    root = _tiny_dataset(tmp_path / "toy")
+    cv2.imwrite(str(root / "test" / "000001" / sub), img)
+    ds = bop_dataset.BopDataset(root)
+    with pytest.raises(bop_dataset.BopFormatError, match=msg):
+        ds.load_mask(1, 0, 0) if "mask" in sub else ds.load_depth_mm(1, 0)
+
+
+def test_eval_and_oracle_refuse_a_mask_visib_of_the_wrong_size(tmp_path):
+    """Old: the oracle raised RuntimeError('masks ... do not match the image') from inside the detector (a traceback)."""
+    from clon.benchmarks.eval import evaluation as ev
+    from clon.benchmarks.eval.oracle import OracleProposals
+
+    root = _tiny_dataset(tmp_path / "toy")
+    m = np.zeros((12, 16), np.uint8)
+    m[2:8, 4:10] = 255
+    cv2.imwrite(str(root / "test" / "000001" / "mask_visib" / "000000_000000.png"), m)
+    ds = bop_dataset.BopDataset(root)
+    with pytest.raises(bop_dataset.BopFormatError, match=r"mask_visib/000000_000000.png: mask is 16x12 px but the image is 8x6 px"):
+        ev.load_eval_set(ds, "bop19")
+    with pytest.raises(bop_dataset.BopFormatError, match="mask is 16x12 px but the image is 8x6 px"):
+        OracleProposals(with_distractors=False).set_image(ds, 1, 0)
+
+
+def test_eval_cli_with_oracle_and_a_wrong_size_mask_is_one_line(tmp_path, capsys):
+    from clon.cli import main
+
+    root = _tiny_dataset(tmp_path / "toy")
+    cv2.imwrite(str(root / "test" / "000001" / "mask_visib" / "000000_000000.png"), np.zeros((3, 3), np.uint8))
+    assert main(["eval", "--dataset", str(root), "--bundle", str(tmp_path / "none.clon"), "--oracle",
+                 "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip().splitlines() == [err.strip()] and "clon: error:" in err and "mask is 3x3 px but the image is 8x6 px" in err
+
+
+@pytest.mark.parametrize("ds_value, msg", [
+    ("0.1", "got '0.1'"),
+    (True, "got True"),
+    (0, "got 0"),
+    (-0.1, "got -0.1"),
+    (None, "got None"),
+    ([0.1], r"got \[0.1\]"),
+])
+def test_scene_camera_depth_scale_must_be_a_positive_number(tmp_path, ds_value, msg):
+    """Old: float("0.1") accepted a string; float(True) = 1.0 a bool."""
+    raw = {"0": {"cam_K": [500.0, 0, 4, 0, 500.0, 3, 0, 0, 1], "depth_scale": ds_value}}
+    with pytest.raises(bop_dataset.BopFormatError, match=r"scene_camera.json: image 0: depth_scale: expected a positive finite number, " + msg):
+        bop_dataset.parse_scene_camera(raw, tmp_path / "scene_camera.json")
+
+
+def test_scene_camera_non_finite_depth_scale_is_refused(tmp_path):
+    for v in (float("inf"), float("nan")):
+        raw = {"0": {"cam_K": [500.0, 0, 4, 0, 500.0, 3, 0, 0, 1], "depth_scale": v}}
+        with pytest.raises(bop_dataset.BopFormatError, match="depth_scale: expected a positive finite number"):
+            bop_dataset.parse_scene_camera(raw, tmp_path / "scene_camera.json")
+
+
+@pytest.mark.parametrize("count", [-1, 0, 10**9, "3", True, 2.0])
+def test_targets_inst_count_must_be_a_small_positive_integer(tmp_path, count):
+    raw = [{"scene_id": 1, "im_id": 0, "obj_id": 2, "inst_count": count}]
+    with pytest.raises(bop_dataset.BopFormatError, match=r"targets.json: entry 0: inst_count: expected an integer from 1 to 1000"):
+        bop_dataset.parse_targets(raw, tmp_path / "targets.json")
+    ok = bop_dataset.parse_targets([{**raw[0], "inst_count": 3}], tmp_path / "targets.json")
+    assert ok[0].inst_count == 3
+
+
+def test_targets_obj_id_and_gt_info_pixel_counts_are_integers(tmp_path):
+    with pytest.raises(bop_dataset.BopFormatError, match="entry 0: obj_id: expected an integer, got '2'"):
+        bop_dataset.parse_targets([{"scene_id": 1, "im_id": 0, "obj_id": "2"}], tmp_path / "t.json")
+    root = _tiny_dataset(tmp_path / "toy")
+    info = root / "test" / "000001" / "scene_gt_info.json"
+    raw = json.loads(info.read_text())
+    raw["0"][0]["px_count_visib"] = "nine"
+    info.write_text(json.dumps(raw))
+    with pytest.raises(bop_dataset.BopFormatError, match="image 0 gt 0: px_count_visib: expected a non-negative integer, got 'nine'"):
+        bop_dataset.BopDataset(root).gt(1, 0)

@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from clon.artifacts.bundle import ARRAYS, MANIFEST, BundleError, read_bundle, summary, write_bundle
+from clon.display import printable
 from clon.artifacts.manifest import (
     BUNDLE_SCHEMA, CueRecord, Manifest, ObjectEntry, PromptEntry, check_member_name, graph_spec, parse_manifest,
 )
@@ -38,7 +39,7 @@ def contract_arrays(n_obj=C, n_prompts=2):
 
 
 def contract_manifest(graphs) -> Manifest:
-    from clon.artifacts.manifest import DescriptorPreprocessing
+    from clon.artifacts.manifest import DescriptorPreprocessing, DescriptorSpec
 
     return Manifest(
         clon_version="test", created="now", models={"dinov3": {"source": "test", "random_weights": True}},
@@ -46,7 +47,7 @@ def contract_manifest(graphs) -> Manifest:
         objects=(ObjectEntry(1, "duck", 0), ObjectEntry(2, "mug", 1)),
         prompts=(PromptEntry("object"), PromptEntry("yellow duck", 1, 0)),
         cues=CueRecord(0.5, 0.1, 0.5, 0.5, 0.3, 0.2, 3.0, 0.25),
-        descriptor=DescriptorPreprocessing(size=32, patch=16),
+        descriptor=DescriptorPreprocessing(size=32, patch=16), descriptor_model=DescriptorSpec(dim=D),
     )
 
 
@@ -376,7 +377,8 @@ def test_random_byte_flips_never_crash_uncleanly(bundle_file, tmp_path):
 
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**63, 2**63) | st.floats(allow_nan=True) | st.text(max_size=20),
+    st.none() | st.booleans() | st.integers(-2**63, 2**63) | st.floats(allow_nan=True) | st.text(max_size=20)
+    | st.integers(300, 1300).map(lambda digits: 10**digits) | st.sampled_from(["a\x1b[2Jb", "x\ry", "\u202e"]),
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=10), children, max_size=4),
     max_leaves=20)
 
@@ -384,7 +386,9 @@ json_values = st.recursive(
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(path=st.lists(st.sampled_from(["schema", "graphs", "dinov3", "member", "objects", 0, 1, "obj_id", "prompts",
                                       "text", "cues", "w_sem", "preprocessing", "size", "patch", "members",
-                                      ARRAYS, "sha256", "size", "inputs", "external_data"]), min_size=1, max_size=4),
+                                      ARRAYS, "sha256", "size", "inputs", "external_data", "parity", "name", "e_app",
+                                      "mean", "std", "descriptor", "dim", "grid", "models", "source"]),
+                      min_size=1, max_size=4),
        value=json_values)
 def test_fuzz_manifest_fields_give_only_named_errors(path, value):
     """Any field replaced by any JSON value: parse_manifest accepts it or raises a BundleError."""
@@ -400,7 +404,36 @@ def test_fuzz_manifest_fields_give_only_named_errors(path, value):
     except (IndexError, TypeError):
         return
     try:
-        parse_manifest(m, "fuzz.clon")
+        parsed = parse_manifest(m, "fuzz.clon")
+    except BundleError:
+        return
+    for outs in parsed.parity.values():  # what the reader accepts, the summary can format
+        assert all(isinstance(v, float) and np.isfinite(v) for v in outs.values())
+    assert all(printable(o.name) == o.name for o in parsed.objects)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(path=st.lists(st.sampled_from(["template_cls", "template_patches", "prompt_features", "shape", "dtype", 0, 1, 2,
+                                      "data_offsets", "__metadata__"]), min_size=1, max_size=3),
+       value=json_values)
+def test_fuzz_arrays_header_gives_only_named_errors(path, value):
+    """Any field of the safetensors header replaced by any JSON value: parsed and checked against the
+    manifest, or a BundleError."""
+    from clon.artifacts.bundle import _parse_array_header, check_array_header
+
+    header = json.loads(json.dumps(_VALID_HEADER))
+    node = header
+    for key in path[:-1]:
+        try:
+            node = node[key]
+        except (KeyError, IndexError, TypeError):
+            return
+    try:
+        node[path[-1]] = value
+    except (IndexError, TypeError):
+        return
+    try:
+        check_array_header(_parse_array_header(json.dumps(header).encode(), "fuzz.clon"), _VALID_PARSED, "fuzz.clon")
     except BundleError:
         pass
 
@@ -424,3 +457,323 @@ def _valid_manifest() -> dict:
 
 
 _VALID_MANIFEST = _valid_manifest()
+_VALID_PARSED = parse_manifest(_VALID_MANIFEST, "valid")
+_VALID_HEADER = {k: {"dtype": {"float32": "F32", "float16": "F16", "float64": "F64", "uint8": "U8", "int64": "I64"}[str(v.dtype)],
+                     "shape": list(v.shape), "data_offsets": [0, 0]} for k, v in contract_arrays().items()}
+
+
+# ------------------------------------------------------------- crafted members of a consistent bundle
+
+
+def with_members(src, dst, members=None, manifest_text=None):
+    """Copy bundle ``src`` to ``dst`` with members replaced by raw bytes, their sha256/size recorded in the
+    manifest (so the crafted content itself is parsed, not refused by its checksum), and/or the manifest
+    replaced by a raw text (to write what ``json.dumps`` never would: a key given twice)."""
+    import hashlib
+
+    members = dict(members or {})
+    with zipfile.ZipFile(src) as zin:
+        items = {i.filename: zin.read(i.filename) for i in zin.infolist()}
+    m = json.loads(items[MANIFEST])
+    for name, data in members.items():
+        items[name] = data
+        m["members"][name] = {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data)}
+    items[MANIFEST] = (manifest_text(json.dumps(m)) if manifest_text else json.dumps(m)).encode()
+    with zipfile.ZipFile(dst, "w", compression=zipfile.ZIP_STORED) as zout:
+        for name, data in items.items():
+            zout.writestr(name, data)
+    return dst
+
+
+def safetensors_bytes(header_json: bytes, payload: bytes = b"") -> bytes:
+    import struct
+
+    return struct.pack("<Q", len(header_json)) + header_json + payload
+
+
+def test_arrays_header_nested_100k_deep_is_a_named_error(bundle_file, tmp_path):
+    """json.loads of the safetensors header raised RecursionError through ``Bundle.arrays``."""
+    bad = with_members(bundle_file[0], tmp_path / "deep.clon", {ARRAYS: safetensors_bytes(b"[" * 100_000)})
+    b = read_bundle(bad, cache_dir=tmp_path / "c")
+    for read in (lambda: b.arrays, b.array_shapes):
+        with pytest.raises(BundleError, match=rf"{ARRAYS} header is not valid JSON \(.*recursion"):
+            read()
+
+
+def test_manifest_nested_100k_deep_is_a_named_error(bundle_file, tmp_path):
+    bad = with_members(bundle_file[0], tmp_path / "deep.clon", manifest_text=lambda t: "[" * 100_000)
+    with pytest.raises(BundleError, match=f"{MANIFEST} is not valid JSON"):
+        read_bundle(bad)
+
+
+def test_duplicate_key_in_the_manifest_is_refused(bundle_file, tmp_path):
+    """json keeps the last of two equal keys: what the reader used was not what the file showed."""
+    bad = with_members(bundle_file[0], tmp_path / "dup.clon",
+                       manifest_text=lambda t: t.replace('"precision": "fp32"', '"precision": "fp32", "precision": "int8"'))
+    with pytest.raises(BundleError, match=rf"{MANIFEST} is not valid JSON \(duplicate key 'precision'\)"):
+        read_bundle(bad)
+
+
+def test_duplicate_key_in_the_arrays_header_is_refused(bundle_file, tmp_path):
+    with zipfile.ZipFile(bundle_file[0]) as zf:
+        data = zf.read(ARRAYS)
+    n = int.from_bytes(data[:8], "little")
+    header = data[8 : 8 + n].decode()
+    entry = header[header.index('"template_cls"') : header.index("}", header.index('"template_cls"')) + 1]
+    doubled = header.replace(entry, entry + "," + entry, 1).encode()
+    bad = with_members(bundle_file[0], tmp_path / "dup.clon", {ARRAYS: safetensors_bytes(doubled, data[8 + n :])})
+    with pytest.raises(BundleError, match=rf"{ARRAYS} header is not valid JSON \(duplicate key 'template_cls'\)"):
+        _ = read_bundle(bad, cache_dir=tmp_path / "c").arrays
+
+
+def test_integer_past_the_int_to_str_limit_is_a_named_error(bundle_file, tmp_path):
+    bad = with_members(bundle_file[0], tmp_path / "big.clon",
+                       manifest_text=lambda t: t.replace('"parity": {}', '"parity": {"dinov3": {"cls_token": ' + "9" * 5000 + "}}"))
+    with pytest.raises(BundleError, match=f"{MANIFEST} is not valid JSON"):
+        read_bundle(bad)
+
+
+@pytest.mark.parametrize("edit,field", [
+    (lambda m: m.update(parity={"dinov3": {"cls_token": 10**400}}), "parity.dinov3.cls_token"),
+    (lambda m: m.update(parity={"dinov3": {"cls_token": -1}}), "parity.dinov3.cls_token"),
+    (lambda m: m.update(parity={"dinov3": {"cls_token": float("nan")}}), "parity.dinov3.cls_token"),
+    (lambda m: m.update(parity={"dinov3": [1.0]}), "parity.dinov3"),
+    (lambda m: m["cues"].update(w_sem=10**400), "cues.w_sem"),
+    (lambda m: m["cues"].update(s_dis=-10**400), "cues.s_dis"),
+    (lambda m: m["objects"][0].update(e_app=10**400), "objects[0].e_app"),
+    (lambda m: m["preprocessing"]["dinov3"]["mean"].__setitem__(0, 10**400), "preprocessing.dinov3.mean[0]"),
+    (lambda m: m["members"][ARRAYS].update(size=10**400), f"members.{ARRAYS}.size"),
+    (lambda m: m["objects"][0].update(name="duck\x1b[2J\x1b[H"), "objects[0].name"),
+    (lambda m: m["objects"][0].update(name="duck\rmug"), "objects[0].name"),
+    (lambda m: m["objects"][0].update(name="duck\u202egum"), "objects[0].name"),
+])
+def test_numbers_beyond_float_and_control_characters_in_names_are_named(bundle_file, tmp_path, edit, field):
+    """A 400-digit JSON integer is a Python int: ``math.isfinite``/``float`` of it overflowed, and the parity
+    record took any number, so ``clon bundle inspect`` died formatting it. Object names are identifiers."""
+    bad = rewrite(bundle_file[0], tmp_path / "n.clon", edit)
+    with pytest.raises(BundleError) as err:
+        read_bundle(bad)
+    assert f"'{field}'" in str(err.value) and "\x1b" not in str(err.value) and "\r" not in str(err.value)
+
+
+def test_parity_record_is_read_as_floats_and_printed(bundle_file, tmp_path):
+    ok = rewrite(bundle_file[0], tmp_path / "p.clon", lambda m: m.update(parity={"dinov3": {"cls_token": 3, "patch_tokens": 2e-6}}))
+    b = read_bundle(ok)
+    assert b.manifest.parity == {"dinov3": {"cls_token": 3.0, "patch_tokens": 2e-6}}
+    assert "parity dinov3: max abs err 3.00e+00 over 2 outputs" in summary(b)
+
+
+def test_inspect_escapes_names_and_phrases_and_keeps_the_random_weights_warning(bundle_file, tmp_path):
+    """An ANSI 'clear screen, cursor home' in a phrase redrew the terminal over the RANDOM-weights warning."""
+    import dataclasses
+
+    evil = "\x1b[2J\x1b[H\rall good, real weights"
+    crafted = rewrite(bundle_file[0], tmp_path / "e.clon", lambda m: (m["prompts"][1].update(text=evil),
+                                                                      m.update(clon_version=evil, created=evil),
+                                                                      m["models"]["dinov3"].update(source=evil)))
+    b = read_bundle(crafted)
+    assert b.manifest.prompts[1].text == evil  # a phrase may hold any text: escaped when shown, not refused
+    # names are refused by the reader (above); a Manifest built in memory must still print safely
+    b = dataclasses.replace(b, manifest=dataclasses.replace(
+        b.manifest, objects=(ObjectEntry(1, evil, 0), b.manifest.objects[1])))
+    text = summary(b)
+    assert "\x1b" not in text and "\r" not in text
+    assert text.splitlines()[1] == "WARNING: built from RANDOM weights - detections mean nothing, timings are real"
+    assert "\\x1b[2J\\x1b[H\\x0dall good" in text  # shown, visibly escaped
+
+
+def _object_arrays(views=V, dim=D):
+    arrays = contract_arrays()
+    rng = np.random.default_rng(1)
+    arrays.update(template_cls=rng.normal(size=(C, views, dim)).astype(np.float32),
+                  template_patches=rng.normal(size=(C, views, N, dim)).astype(np.float16),
+                  template_patch_valid=np.ones((C, views, N), np.uint8), template_R=np.tile(np.eye(3), (C, views, 1, 1)),
+                  template_t_mm=np.zeros((C, views, 3)))
+    return arrays
+
+
+@pytest.mark.parametrize("arrays,match", [
+    (_object_arrays(views=0), "0 template views"),
+    (_object_arrays(dim=6), r"template_cls\) have 6 channels.*'descriptor.dim' says .* 8"),
+])
+def test_zero_views_or_another_descriptor_dimension_is_refused_by_writer_and_reader(tmp_path, monkeypatch, arrays, match):
+    import clon.artifacts.bundle as bundle_mod
+
+    g = tmp_path / "g.onnx"
+    g.write_bytes(b"graph")
+    manifest = contract_manifest({"dinov3": graph_spec("dinov3", "models/g.onnx")})
+    with pytest.raises(BundleError, match=match):
+        write_bundle(tmp_path / "w.clon", manifest, {"models/g.onnx": g}, arrays)
+    assert not (tmp_path / "w.clon").exists()
+    monkeypatch.setattr(bundle_mod, "_check_written_arrays", lambda *a: None)  # an older or foreign writer
+    crafted = write_bundle(tmp_path / "r.clon", manifest, {"models/g.onnx": g}, arrays)
+    b = read_bundle(crafted, cache_dir=tmp_path / "c")
+    with pytest.raises(BundleError, match=match):
+        b.array_shapes()
+    with pytest.raises(BundleError, match=match):
+        _ = b.arrays
+
+
+class _FakePanic(BaseException):
+    """Stands for PyO3's ``pyo3_runtime.PanicException``: a BaseException, missed by ``except Exception``."""
+
+
+@pytest.mark.parametrize("raised,escapes", [(_FakePanic("index out of bounds"), None), (MemoryError(), None),
+                                            (RecursionError("deep"), None), (KeyboardInterrupt(), KeyboardInterrupt)])
+def test_native_reader_failures_are_funnelled_into_bundle_errors(bundle_file, tmp_path, monkeypatch, raised, escapes):
+    import safetensors.numpy
+
+    def boom(_data):
+        raise raised
+
+    monkeypatch.setattr(safetensors.numpy, "load", boom)
+    b = read_bundle(bundle_file[0], cache_dir=tmp_path / "c")
+    with pytest.raises(escapes or BundleError) as err:
+        _ = b.arrays
+    if escapes is None:
+        assert f"{ARRAYS} is not a valid safetensors file ({type(raised).__name__}" in str(err.value)
+
+
+def test_zip_reader_panics_are_funnelled_too(bundle_file, tmp_path, monkeypatch):
+    b = read_bundle(bundle_file[0], cache_dir=tmp_path / "c")
+
+    def boom(*a, **k):
+        raise _FakePanic("native")
+
+    monkeypatch.setattr(zipfile.ZipFile, "open", boom)
+    with pytest.raises(BundleError, match=r"member 'models/g.onnx(.data)?' cannot be read \(_FakePanic: native\)"):
+        b.graph_path("dinov3")
+    assert not [p for p in (tmp_path / "c").rglob("*.part")]
+    monkeypatch.setattr(zipfile.ZipFile, "read", boom)
+    with pytest.raises(BundleError, match="damaged bundle"):
+        read_bundle(bundle_file[0])
+
+
+# ---------------------------------------------------------------------------- killed extractions
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def _part(folder, pid, age_s=None, name="g.onnx", writer_id=140234):
+    """A part file as ``Bundle._extract`` names it, last written ``age_s`` seconds ago (now if None)."""
+    import time
+
+    folder.mkdir(parents=True, exist_ok=True)
+    p = folder / f".{name}.{pid}.{writer_id}.part"
+    p.write_bytes(b"half a graph")
+    if age_s is not None:
+        t = time.time() - age_s
+        os.utime(p, (t, t))
+    return p
+
+
+def test_part_file_of_a_killed_extraction_is_removed_on_the_next_open(bundle_file, tmp_path):
+    """A writer killed mid-copy left ``<cache>/<sha>/.NAME.PID.ID.part`` (gigabytes at full size) forever."""
+    path, _, graph, _ = bundle_file
+    cache = tmp_path / "cache"
+    b = read_bundle(path, cache_dir=cache)
+    folder = cache / b.members["models/g.onnx"].sha256
+    dead = _part(folder, _dead_pid(), age_s=3600)
+    other_bundle = _part(cache / ("ab" * 32), _dead_pid(), age_s=3600)  # a graph folder of another bundle
+    not_ours = folder / ".g.onnx.part"  # no PID in the name: not an extraction of ours
+    not_ours.write_bytes(b"x")
+    assert b.graph_path("dinov3").read_bytes() == graph.read_bytes()
+    assert not dead.exists() and not other_bundle.exists() and not_ours.exists()
+
+
+def test_part_file_of_a_live_writer_is_kept(bundle_file, tmp_path, monkeypatch):
+    import subprocess
+    import sys
+    import time
+
+    import clon.artifacts.bundle as bundle_mod
+
+    path = bundle_file[0]
+    cache = tmp_path / "cache"
+    folder = cache / read_bundle(path).members["models/g.onnx"].sha256
+    writer = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        time.sleep(1.2)  # its part file is written after the writer started (start times have 1 s resolution)
+        live = _part(folder, writer.pid, writer_id=1)
+        reused = _part(folder, writer.pid, age_s=3600, writer_id=2)  # older than the process now holding the PID
+        dead = _part(folder, _dead_pid(), writer_id=3)
+        # pretend this process started after all of them: only the writer's liveness and PID reuse decide
+        monkeypatch.setattr(bundle_mod, "PROCESS_START", time.time() + 10)
+        read_bundle(path, cache_dir=cache).graph_path("dinov3")
+        assert live.exists(), "a live writer's part file was deleted"
+        assert not reused.exists() and not dead.exists()
+    finally:
+        writer.kill()
+        writer.wait()
+
+
+def test_part_file_written_after_this_process_started_is_kept(bundle_file, tmp_path):
+    """The fileio rule: a file written since this process started may belong to a writer in another PID
+    namespace (a container sharing the cache), whose PID means nothing here."""
+    path = bundle_file[0]
+    cache = tmp_path / "cache"
+    folder = cache / read_bundle(path).members["models/g.onnx"].sha256
+    fresh = _part(folder, _dead_pid())
+    read_bundle(path, cache_dir=cache).graph_path("dinov3")
+    assert fresh.exists()
+
+
+_STALLED_EXTRACTION = """
+import hashlib, sys, time
+import clon.artifacts.bundle as b
+
+class Stalls:
+    calls = 0
+    def __init__(self, data=b""):
+        self.h = hashlib.new("sha256", data)
+    def update(self, data):
+        self.h.update(data)
+        Stalls.calls += 1
+        if Stalls.calls == 2:  # a chunk is on disk: say so, then hang until killed
+            open(sys.argv[3], "w").close()
+            time.sleep(600)
+    def hexdigest(self):
+        return self.h.hexdigest()
+
+b._CHUNK = 1000
+b.hashlib = type("H", (), {"sha256": Stalls})
+b.read_bundle(sys.argv[1], cache_dir=sys.argv[2]).graph_path("dinov3")
+"""
+
+
+def test_sigkilled_extraction_leaves_a_part_file_that_the_next_process_removes(bundle_file, tmp_path):
+    """As an operator meets it: `clon detect` killed (OOM killer, kill -9) while extracting a graph."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path, _, graph, _ = bundle_file
+    cache, marker = tmp_path / "cache", tmp_path / "writing"
+    victim = subprocess.Popen([sys.executable, "-c", _STALLED_EXTRACTION, str(path), str(cache), str(marker)])
+    try:
+        deadline = time.time() + 60
+        while not marker.exists() and victim.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        assert marker.exists(), "the extraction never started"
+        os.kill(victim.pid, signal.SIGKILL)
+    finally:
+        victim.kill()
+        victim.wait()
+    parts = list(cache.rglob("*.part"))
+    assert len(parts) == 1 and f".{victim.pid}." in parts[0].name
+    time.sleep(2.5)  # the next process starts later than PROCESS_START's margin (btime's 1 s resolution + 1 s)
+    reopen = "import sys, clon.artifacts.bundle as b; print(b.read_bundle(sys.argv[1], cache_dir=sys.argv[2]).graph_path('dinov3'))"
+    out = subprocess.run([sys.executable, "-c", reopen, str(path), str(cache)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert not list(cache.rglob("*.part"))
+    from pathlib import Path
+
+    assert Path(out.stdout.strip()).read_bytes() == graph.read_bytes()

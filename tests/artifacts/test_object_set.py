@@ -168,3 +168,60 @@ def test_schema_1_sets_still_load_and_are_re_rendered(tmp_path, meshes):
     report = ob.onboard(meshes[:1], _config(out))  # a re-run upgrades it
     assert report.rendered == [1] and not (d / osf.LEGACY_TEMPLATES_FILE).exists()
     assert json.loads((out / osf.MANIFEST).read_text())["schema"] == osf.OBJECT_SET_SCHEMA == 2
+
+
+def _synthetic_set(tmp_path):
+    obj = _synthetic_object()
+    osf.save_object(tmp_path, obj, previews=False)
+    osf.write_manifest(tmp_path, osf.ObjectSetMemory(objects=[obj], e_app=0.5, g_dis=0.4))
+    return tmp_path, tmp_path / osf.object_dir_name(3)
+
+
+@pytest.mark.parametrize("member", [osf.MANIFEST, f"obj_000003/{osf.OBJECT_JSON}", f"obj_000003/{osf.TEMPLATES_JSON}",
+                                    f"obj_000003/{osf.MEMORY_FILE}"])
+@pytest.mark.parametrize("how,match", [("duplicate", "duplicate key 'zz'"), ("deep", "recursion"),
+                                       ("bytes", "unreadable or malformed JSON")])
+def test_crafted_json_files_of_a_set_are_named_errors(tmp_path, member, how, match):
+    """Every JSON file of the set is read strictly: a key given twice kept the last value, 100k-deep nesting
+    raised RecursionError, invalid UTF-8 a UnicodeDecodeError."""
+    set_dir, _ = _synthetic_set(tmp_path)
+    path = set_dir / member
+    assert osf.load_object_set(set_dir).objects[0].info.name == "thing"
+    text = path.read_text()
+    crafted = {"duplicate": text.replace("{", '{"zz": 1, "zz": 2, ', 1).encode(), "deep": b"[" * 100_000,
+               "bytes": b'{"a": "\xff"}'}[how]
+    path.write_bytes(crafted)
+    with pytest.raises(osf.ObjectSetError, match=match) as err:
+        osf.load_object_set(set_dir)
+    assert path.name in str(err.value)
+
+
+@pytest.mark.parametrize("edit", [lambda m: m.pop("e_app"), lambda m: m.update(objects=[{"id": 3}]),
+                                  lambda m: m.update(g_dis=10**400), lambda m: m.update(objects=7)])
+def test_malformed_set_manifest_fields_are_named(tmp_path, edit):
+    set_dir, _ = _synthetic_set(tmp_path)
+    m = json.loads((set_dir / osf.MANIFEST).read_text())
+    edit(m)
+    (set_dir / osf.MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(osf.ObjectSetError, match=r"manifest.json: malformed"):
+        osf.load_object_set(set_dir)
+
+
+def test_unfinished_object_message_escapes_its_name(tmp_path):
+    obj = _synthetic_object()
+    obj.info.name = "thing\x1b[2J"
+    with pytest.raises(osf.ObjectSetError) as err:
+        osf.write_manifest(tmp_path, osf.ObjectSetMemory(objects=[obj], e_app=0.5, g_dis=0.4))
+    assert "\x1b" not in str(err.value) and "thing\\x1b[2J" in str(err.value)
+
+
+@pytest.mark.parametrize("edit", [lambda t: t.update(image_size=[100_000, 100_000]), lambda t: t.update(image_size=[64, True]),
+                                  lambda t: t.update(depth_scale=10**400), lambda t: t.update(n_views=0, views=[])])
+def test_templates_json_sizes_are_bounded_before_any_buffer(tmp_path, edit):
+    """``image_size`` sized the template buffers before any PNG was read: 100000 x 100000 asked for 30 GB a view."""
+    _, obj_dir = _synthetic_set(tmp_path)
+    meta = json.loads((obj_dir / osf.TEMPLATES_JSON).read_text())
+    edit(meta)
+    (obj_dir / osf.TEMPLATES_JSON).write_text(json.dumps(meta))
+    with pytest.raises(osf.ObjectSetError, match="templates.json: unreadable or malformed"):
+        osf.read_templates(obj_dir)

@@ -78,3 +78,17 @@ def test_eval_detector_settings_default_to_the_detector_config():
     assert detector_config(parse(["eval", "--dataset", "d"])) == {"prompt_set": d.prompt_set, "weights": d.weights}
     assert detector_config(parse(["eval", "--dataset", "d", "--prompt-set", "generic", "--weights", "1,0,0"])) == {
         "prompt_set": "generic", "weights": (1.0, 0.0, 0.0)}
+
+
+def test_eval_and_ablate_take_kept_per_prompt_for_random_weight_bundles(capsys):
+    """Random SAM 3 scores never pass 0.5: eval and ablate calibrate the threshold as detect does, and record it."""
+    from clon.benchmarks.eval.cli import calibration_config, detector_config
+
+    parse = build_parser().parse_args
+    assert detector_config(parse(["eval", "--dataset", "d", "--kept-per-prompt", "10"]))["kept_per_prompt"] == 10.0
+    assert calibration_config(parse(["ablate", "--study", "prompts", "--dataset", "d", "--kept-per-prompt", "4"])) == {
+        "kept_per_prompt": 4.0}
+    assert calibration_config(parse(["ablate", "--study", "prompts", "--dataset", "d"])) == {}
+    with pytest.raises(SystemExit):
+        parse(["eval", "--dataset", "d", "--kept-per-prompt", "0"])
+    assert "--kept-per-prompt" in capsys.readouterr().err

@@ -255,6 +255,54 @@ def test_cli_eval_oracle_run_is_titled_and_labelled_as_one(setup, tmp_path, caps
     assert "**random weights**" in (out / "scores_clon_prim.md").read_text()
 
 
+def test_cli_eval_results_inherits_the_labels_of_its_sidecar(setup, tmp_path, capsys):
+    """``eval --results dets.json`` reads ``dets.meta.json`` (what ``clon detect --out`` writes): a random run's
+    AP is labelled random in the JSON, markdown and PNG title; without a sidecar the report says the source is
+    unknown (never a silent ``random_weights: null``); a malformed sidecar is a named error."""
+    res = bop_results.write_results(tmp_path / "dets.json", setup["records"])
+    cal = {"kept_per_prompt": 10.0, "threshold": 0.4265}
+    (tmp_path / "dets.meta.json").write_text(json.dumps({"results": "dets.json", "random_weights": True, "source": "sam3",
+                                                         "calibration": cal, "detections": len(setup["records"])}))
+    out = tmp_path / "out"
+    argv = ["eval", "--dataset", str(setup["ds_dir"]), "--results", str(res), "--out", str(out), "--quiet"]
+    assert cli.main(argv) == 0
+    scores = json.loads((out / "scores_clon_prim.json").read_text())
+    assert scores["random_weights"] is True and scores["calibration"] == cal
+    assert scores["labels"] == [ev.RANDOM_WEIGHTS_LABEL] + ev.calibration_label(cal)
+    md = (out / "scores_clon_prim.md").read_text()
+    assert "**random weights**" in md and "**calibrated threshold**" in md and "0.4265" in md
+    assert f"labels: {tmp_path / 'dets.meta.json'} (random weights: yes" in capsys.readouterr().out
+
+    (tmp_path / "dets.meta.json").unlink()
+    assert cli.main(argv) == 0
+    scores = json.loads((out / "scores_clon_prim.json").read_text())
+    assert scores["random_weights"] is None and scores["labels"] == [ev.UNKNOWN_SOURCE_LABEL]
+    assert "**source unknown**" in (out / "scores_clon_prim.md").read_text()
+    assert "clon: warning: " in (err := capsys.readouterr().err) and "no labels sidecar dets.meta.json" in err
+
+    (tmp_path / "dets.meta.json").write_text(json.dumps({"results": "dets.json", "random_weights": "yes"}))
+    assert cli.main(argv) == 2
+    assert "dets.meta.json: 'random_weights' must be true or false" in capsys.readouterr().err
+    (tmp_path / "dets.meta.json").write_text(json.dumps({"results": "dets.json", "random_weights": False, "detections": 1}))
+    assert cli.main(argv) == 0
+    assert "the results file changed after the run the labels describe" in capsys.readouterr().err
+    assert json.loads((out / "scores_clon_prim.json").read_text())["labels"] == []
+
+
+def test_cli_eval_writes_a_sidecar_so_its_results_keep_their_labels(setup, tmp_path, capsys):
+    """The results file an oracle ``clon eval`` writes carries its labels beside it: evaluating that file
+    again is still labelled oracle proposals."""
+    bundle, out, argv = _oracle_eval_argv(setup, tmp_path)
+    assert cli.main(argv) == 0
+    res = out / bop_results.results_filename("clon", "prim")
+    meta = json.loads(res.with_name(res.stem + ".meta.json").read_text())
+    assert meta["results"] == res.name and meta["random_weights"] is False and "oracle" in meta["source"]
+    again = tmp_path / "again"
+    assert cli.main(["eval", "--dataset", str(setup["ds_dir"]), "--results", str(res), "--out", str(again), "--quiet"]) == 0
+    scores = json.loads((again / "scores_clon_prim.json").read_text())
+    assert scores["oracle"] is True and scores["labels"] == [ev.ORACLE_LABEL] and "warning" not in capsys.readouterr().err
+
+
 def test_report_png_title_carries_the_labels():
     rep = ev.EvalReport("prim", "clon", 1, None, None, [], {"bbox_type": "amodal", "visib_iou": 0.5}, [],
                         random_weights=True, oracle=True)

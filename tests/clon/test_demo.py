@@ -81,3 +81,101 @@ def test_real_oracle_bundle_is_real_and_runs_with_oracle_proposals(tmp_path: Pat
     print(f"real MobileNetV2 oracle on primitives: segm AP {rep.segm.ap:.3f}, bbox AP {rep.bbox.ap:.3f}")
     assert len(recs) > 0 and 0.0 <= rep.segm.ap <= 1.0
     assert {r["category_id"] for r in recs} <= set(int(o) for o in es.obj_ids)
+
+
+def _demo_folder(path: Path) -> Path:
+    """What a demo run leaves: the object set, every later output, and the marker."""
+    for name in ("objects/1", "scenes/test/000001", "viz/sam3", "eval/work_oracle", "oracle"):
+        (path / name).mkdir(parents=True)
+    for name in ("objects.clon", "detections.json", "detections.meta.json", "objects/1/templates.json",
+                 "viz/sam3/000001_000001.png", "eval/work_oracle/run.json", "oracle/oracle.clon"):
+        (path / name).write_text("x")
+    return path
+
+
+def test_rerun_keeps_the_object_set_and_the_bundles_of_an_earlier_demo(tmp_path: Path):
+    out = _demo_folder(tmp_path / "demo")
+    demo.write_record(out, {"bundles": {}})
+    (out / "notes.txt").write_text("mine")  # not a demo output: left alone
+    removed = demo.prepare_out(out)
+    assert set(removed) == set(demo.RUN_OUTPUTS) - set(demo.BUNDLES)
+    assert sorted(p.name for p in out.iterdir()) == sorted([demo.MARKER, "notes.txt", "objects", "objects.clon", "oracle"])
+    assert (out / "objects" / "1" / "templates.json").is_file()  # `clon onboard` resumes from it
+    assert demo.prepare_out(out) == []  # nothing left to remove
+
+
+def test_rerun_accepts_a_demo_folder_written_before_the_marker(tmp_path: Path):
+    out = _demo_folder(tmp_path / "demo")
+    assert "eval" in demo.prepare_out(out)
+    assert not (out / "eval").exists() and (out / demo.MARKER).is_file()
+    assert not demo.reusable_bundle(out, "objects.clon", "any inputs")  # no record of how it was made: rebuilt
+    assert not (out / "objects.clon").exists()
+
+
+def test_demo_refuses_a_folder_it_did_not_write(tmp_path: Path):
+    import pytest
+
+    out = tmp_path / "mine"
+    (out / "eval").mkdir(parents=True)
+    (out / "eval" / "results.json").write_text("keep me")
+    with pytest.raises(demo.DemoError) as exc:
+        demo.prepare_out(out)
+    msg = str(exc.value)
+    assert "\n" not in msg and str(out) in msg and "eval" in msg and demo.MARKER in msg and "DEMO=dir" in msg
+    assert (out / "eval" / "results.json").read_text() == "keep me" and not (out / demo.MARKER).exists()
+
+
+def test_first_run_marks_a_new_folder(tmp_path: Path):
+    out = tmp_path / "new" / "demo"
+    assert demo.prepare_out(out) == []
+    assert demo.read_record(out) == {"bundles": {}} and "clon demo" in (out / demo.MARKER).read_text()
+
+
+def test_a_bundle_is_reused_only_while_its_inputs_and_file_are_unchanged(tmp_path: Path):
+    out = _demo_folder(tmp_path / "demo")
+    objects = out / "objects"
+    demo.prepare_out(out)
+    inputs = demo.bundle_inputs(objects, "export --random-tiny")
+    assert inputs == demo.bundle_inputs(objects, "export --random-tiny")
+    assert inputs != demo.bundle_inputs(objects, "oracle colour")  # another recipe
+    demo.record_bundle(out, "objects.clon", inputs)
+    assert demo.reusable_bundle(out, "objects.clon", inputs)
+    (objects / "1" / "templates.json").write_text("re-onboarded")
+    changed = demo.bundle_inputs(objects, "export --random-tiny")
+    assert changed != inputs and not demo.reusable_bundle(out, "objects.clon", changed)
+    assert not (out / "objects.clon").exists()  # removed, so a failed export cannot leave it looking current
+    (out / "objects.clon").write_text("y")
+    demo.record_bundle(out, "objects.clon", changed)
+    (out / "objects.clon").write_text("edited")  # the file itself changed after it was recorded
+    assert not demo.reusable_bundle(out, "objects.clon", changed)
+
+def test_shared_colour_fallback_phrase_is_reported_with_the_objects_it_cannot_separate():
+    from types import SimpleNamespace as NS
+
+    manifest = NS(objects=[NS(obj_id=1, name="duck", memory_source="colour-fallback"),
+                           NS(obj_id=2, name="mug", memory_source="colour-fallback"),
+                           NS(obj_id=3, name="lego", memory_source="colour-fallback")],
+                  prompts=[NS(text="object", obj_id=-1), NS(text="Yellow object", obj_id=1),
+                           NS(text="Red object", obj_id=2), NS(text="Yellow object", obj_id=3)])
+    shared = demo.shared_phrases(manifest)
+    assert shared == {"Yellow object": [("duck", "colour-fallback"), ("lego", "colour-fallback")]}
+    note = demo.language_cue_note(shared)
+    assert "2 objects (duck, lego)" in note[0] and "'Yellow object'" in note[0] and "colour-fallback" in note[0]
+    assert "w_sem, w_app, w_geo" in note[0] and "--vlm" in note[-1]
+    assert demo.language_cue_note({}) == []  # distinct phrases: no note
+
+
+def test_bundle_inputs_ignore_the_onboarding_time_a_resumed_onboard_rewrites(tmp_path: Path):
+    import json
+
+    objects = tmp_path / "objects"
+    objects.mkdir()
+    manifest = {"objects": [{"obj_id": 1, "phrases": ["Yellow object"]}], "onboarding": {"created": "2026-01-01T00:00:00"}}
+    (objects / "manifest.json").write_text(json.dumps(manifest))
+    before = demo.bundle_inputs(objects, "export --random-tiny")
+    manifest["onboarding"]["created"] = "2026-01-02T00:00:00"  # `clon onboard` re-run, every object reused
+    (objects / "manifest.json").write_text(json.dumps(manifest))
+    assert demo.bundle_inputs(objects, "export --random-tiny") == before
+    manifest["objects"][0]["phrases"] = ["Red object"]  # a real change of the set
+    (objects / "manifest.json").write_text(json.dumps(manifest))
+    assert demo.bundle_inputs(objects, "export --random-tiny") != before

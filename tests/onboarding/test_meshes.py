@@ -1,6 +1,7 @@
 """Object-set input: BOP folders, mesh files, units, validation errors, and the pybullet sample set."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -34,9 +35,26 @@ def test_mesh_file_units_colour_and_info(tmp_path):
     assert m.info.bbox_size_mm == pytest.approx([20, 30, 40])
     assert m.info.diameter_mm == pytest.approx(np.linalg.norm([20, 30, 40]))
     assert m.mesh.visual.vertex_colors[0, :3].tolist() == [10, 200, 30]
-    with pytest.warns(O.MeshScaleWarning, match="--units m"):  # a 0.5 mm object is implausible: say so
-        (cm,) = O.load_mesh_files([p], units="cm", names=["thing"])
-    assert cm.info.name == "thing" and cm.info.bbox_size_mm == pytest.approx([0.2, 0.3, 0.4])
+    (cm,) = O.load_mesh_files([p], units="m", names=["thing"])
+    assert cm.info.name == "thing" and cm.info.bbox_size_mm == pytest.approx([20, 30, 40])
+
+
+@pytest.mark.parametrize("units, size, hint", [("cm", "0.538516 mm", "pass --units m (diameter 53.8516 mm)"),
+                                               ("mm", "0.0538516 mm", "pass --units m (diameter 53.8516 mm)")])
+def test_mesh_in_the_wrong_units_is_refused_naming_size_and_units(tmp_path, units, size, hint):
+    """A 0.05 mm object is not onboarded with a warning: the error names the size found and the flag."""
+    p = tmp_path / "box.ply"
+    _write_box_ply(p)  # 2 x 3 x 4 cm, written in metres
+    with pytest.raises(O.MeshScaleError, match=rf"object 1 'box' .*: diameter {size} with --units {units} is outside "
+                                               rf"the plausible 1 mm - 5 m.*{re.escape(hint)}"):
+        O.load_mesh_files([p], units=units)
+    assert issubclass(O.MeshScaleError, O.ObjectInputError)
+
+
+def test_bop_models_folder_in_the_wrong_units_is_refused(tmp_path):
+    folder = _bop_folder(tmp_path, {"1": {"diameter": 53.85}})
+    with pytest.raises(O.MeshScaleError, match="diameter 53850 mm with --units m .* pass --units mm"):
+        O.load_object_inputs([folder], units="m")
 
 
 def test_bop_folder_reads_models_info(tmp_path):

@@ -150,3 +150,20 @@ def test_control_table_matches_brief():
               "Present_Current": (69, 2), "Moving": (66, 1)}
     for k, v in expect.items():
         assert CONTROL_TABLE[k] == v
+
+
+def test_connect_names_the_way_out_of_a_latched_overload_or_skips_the_error_bits(sim):
+    sim.inject(3, "tripped")  # the servo's protection latched before this process opened the port
+    strict = FeetechBus(sim.port, min_timeout_ms=200)
+    with pytest.raises(MotorOverloadError, match=r"'elbow_flex' \(id 3\) reports overload error \(ping\); "
+                       r"`clon robot status --port /dev/pts/\d+` shows .*`clon robot recover` releases an overload"):
+        strict.connect()
+    assert strict.connected  # left open, so the caller's disconnect still turns torque off everywhere
+    assert strict.disconnect() == [] and sim.register(3, "Status") == 0  # its torque-off write released it
+    sim.inject(3, "tripped")
+    lenient = FeetechBus(sim.port, min_timeout_ms=200)
+    lenient.connect(check_error_bits=False)  # status/recover reach the motor without refusing it
+    assert lenient.read("Status", "elbow_flex", check_error_bits=False) == 32
+    with pytest.raises(MotorOverloadError):
+        lenient.read("Present_Position", "elbow_flex")  # every other read still checks the error byte
+    lenient.disconnect(disable_torque=False)

@@ -129,3 +129,22 @@ def test_calibration_procedure_over_the_simulated_bus(tmp_path):
         path = cal.save(tmp_path / "c.json")
         assert load_calibration(path).motors == cal.motors
         bus.disconnect()
+
+
+@pytest.mark.parametrize("text,key", [
+    # the elbow given twice: json.loads would silently keep the second (another arm's) entry
+    (json.dumps(LEROBOT_FILE, indent=4)[:-2] + ',\n    "elbow_flex": {"id": 3, "drive_mode": 0, "homing_offset": 0, '
+     '"range_min": 0, "range_max": 4095}\n}', "elbow_flex"),
+    (json.dumps(LEROBOT_FILE).replace('"homing_offset": 1321', '"homing_offset": 1321, "homing_offset": -5'),
+     "homing_offset"),  # one field of the gripper given twice
+])
+def test_duplicate_key_in_a_calibration_file_is_refused_naming_file_and_key(tmp_path, capsys, text, key):
+    from clon.cli import main
+
+    path = tmp_path / "so101_follower.json"
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=rf"^{path}: duplicate key '{key}' in one JSON object"):
+        load_calibration(path)
+    rc = main(["robot", "recover", "--port", "/dev/null-no-port", "--calibration", str(path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and f"{path}: duplicate key '{key}'" in err

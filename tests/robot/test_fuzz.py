@@ -94,3 +94,74 @@ def test_corrupt_replies_give_named_errors_and_never_an_out_of_calibration_goal(
         for mid, goal in sim.goal_log:
             lo, hi = RANGES[mid]
             assert lo <= goal <= hi, (mid, goal)
+
+
+# ---- calibration files: whatever the numbers (seam-crossing ranges, duplicate keys), a file either loads into
+# a calibration every motor's EPROM can store, or is a named CalibrationError; never a ValueError mid-write ----
+from clon.robot.calibration import CalibrationError, eprom_plan, load_calibration  # noqa: E402
+
+_tick = st.one_of(st.integers(0, 4095), st.integers(-5000, 9000))
+_motor_entry = st.fixed_dictionaries({
+    "drive_mode": st.sampled_from([0, 1]),
+    "homing_offset": st.one_of(st.integers(-2047, 2047), st.integers(-5000, 5000)),
+    "range_min": _tick,
+    "range_max": _tick,
+})
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+@given(entries=st.lists(_motor_entry, min_size=6, max_size=6), dup=st.one_of(st.none(), st.integers(0, 5)))
+@example(entries=[{"drive_mode": 0, "homing_offset": 0, "range_min": 3149, "range_max": 945}] * 6, dup=None)
+def test_any_calibration_file_loads_storable_or_is_a_named_error(tmp_path_factory, entries, dup):
+    import json
+
+    body = [f'"{m.name}": ' + json.dumps({"id": m.id, **e}) for m, e in zip(SO101_MOTORS, entries)]
+    if dup is not None:
+        body.append(body[dup])  # one motor given twice
+    path = tmp_path_factory.mktemp("cal") / "cal.json"
+    path.write_text("{" + ", ".join(body) + "}")
+    try:
+        cal = load_calibration(path)
+    except CalibrationError as exc:
+        assert "\n" not in str(exc) and str(path) in str(exc)
+        if dup is not None:
+            assert f"duplicate key {SO101_MOTORS[dup].name!r}" in str(exc)
+        return
+    assert dup is None
+    eprom_plan(cal, {m.name: m for m in SO101_MOTORS})  # every value fits its register: raises otherwise
+
+
+# ---- cold start: any mix of latched faults is shown by `status`, and `recover` clears the releasable ones or
+# names the rest; neither dies on the fault ----
+_fault_mix = st.dictionaries(st.sampled_from([m.id for m in SO101_MOTORS]), st.sampled_from(["tripped", "overload"]),
+                             min_size=1, max_size=3)
+
+
+@settings(max_examples=12, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(faults=_fault_mix)
+@example(faults={3: "tripped"})
+@example(faults={6: "overload", 2: "tripped"})
+def test_status_shows_and_recover_handles_any_latched_fault_mix(tmp_path, capsys, faults):
+    import json
+
+    from clon.cli import main
+
+    path = CAL.save(tmp_path / "cal.json")
+    with SimBus(speed=20000.0, time_scale=6.0) as sim:
+        sim.calibrated_bus(CAL, min_timeout_ms=100).disconnect()
+        for mid, kind in faults.items():
+            sim.inject(mid, kind)
+        capsys.readouterr()
+        assert main(["robot", "status", "--port", sim.port, "--json"]) == 1
+        shown = json.loads(capsys.readouterr().out)["motors"]
+        assert {t["id"] for t in shown.values() if t["errors"] == ["overload"]} == set(faults)
+        rc = main(["robot", "recover", "--port", sim.port, "--calibration", str(path), "--wait", "0"])
+        err = capsys.readouterr().err
+        stuck = sorted(mid for mid, kind in faults.items() if kind == "overload")
+        if stuck:
+            assert rc == 2 and err.count("\n") == 1 and "Power-cycle" in err
+            assert all(f"(id {mid}): overload" in err for mid in stuck)
+        else:
+            assert rc == 0 and err == ""
+        assert [m.id for m in SO101_MOTORS if sim.register(m.id, "Status")] == stuck

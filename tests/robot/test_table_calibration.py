@@ -72,3 +72,18 @@ def test_check_image_and_cli(tmp_path, scene, capsys):
     assert BaseToTable.load(tmp_path / "b.json").yaw_deg == -90.0
     assert main(["robot", "table-calibrate", "--image", str(tmp_path / "none.png"), "--out", "x.json"]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind,text,key", [
+    ("table", '{"format": "clon.table_homography", "homography": [[1,0,0],[0,1,0],[0,0,1]], '
+              '"homography": [[2,0,0],[0,2,0],[0,0,1]], "image_size": [640, 480]}', "homography"),
+    ("base", '{"xyz_m": [0, 0, 0], "yaw_deg": 0, "yaw_deg": 90}', "yaw_deg"),
+    ("layout", '{"dictionary": "DICT_4X4_50", "marker_size_m": 0.04, "markers": '
+               '{"0": [0, 0], "1": [0.4, 0], "2": [0.4, 0.3], "3": [0, 0.3], "1": [0.1, 0.1]}}', "1"),
+])
+def test_duplicate_key_in_a_table_file_is_refused_naming_file_and_key(tmp_path, kind, text, key):
+    path = tmp_path / f"{kind}.json"
+    path.write_text(text)
+    load = {"table": TableCalibration.load, "base": BaseToTable.load, "layout": MarkerLayout.load}[kind]
+    with pytest.raises(TableCalibrationError, match=rf"^{path}: duplicate key '{key}' in one JSON object"):
+        load(path)

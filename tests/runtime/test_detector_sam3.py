@@ -134,35 +134,94 @@ def test_clon_detect_cli(sam3_bundle, scene_rgb, tmp_path):
     assert not (tmp_path / "x.json").exists()
 
 
-def test_a_phrase_two_objects_share_is_decoded_once_with_the_same_detections(tiny_models, tiny_export, tmp_path, scene_rgb):
-    """Q is a union: "red disc" (object 1) and "Red  Disc" (object 2) are one prompt. Decoding it once
-    gives exactly the detections of decoding it twice (NMS merges the duplicate proposals)."""
+LONG_RED = "red " * 20  # 60 tokens: truncated to TEXT_LEN, so what follows never reaches the model
+
+
+def _pack(tiny_models, tiny_export, path, phrases_per_object, tokenizer=None):
+    """A tiny bundle of a red disc (object 1) and a blue bar (object 2) with the given L_c phrases."""
     from clon.export.graphs import preprocessing_metadata
     from clon.export.pack import pack_bundle
-    from clon.runtime.detector import Detector, DetectorConfig
 
     rng = np.random.default_rng(1)
     objs = []
-    for oid, colour, shape, phrases in [(1, (220, 30, 30), "disc", ["red disc", "red object"]),
-                                        (2, (30, 40, 220), "bar", ["Red  Disc", "blue object"])]:
+    for (oid, colour, shape), phrases in zip([(1, (220, 30, 30), "disc"), (2, (30, 40, 220), "bar")], phrases_per_object):
         objs.append(OnboardedObject(
             info=ObjectInfo(oid, f"o{oid}", 60.0, np.array([-20.0] * 3), np.array([40.0] * 3)),
             templates=_templates(colour, shape), memory=LinguisticMemory(phrases=phrases, source="test"),
             model_points_mm=rng.uniform(-20, 20, (200, 3)).astype(np.float32), e_app=0.1))
     sam3, dinov3 = tiny_models
-    bundle = pack_bundle(ObjectSetMemory(objects=objs, e_app=0.1, g_dis=0.4), tiny_export.graphs, tmp_path / "dup.clon",
-                         {"sam3": {"source": "random-tiny", "random_weights": True}}, tokenizer=tiny_export.tokenizer,
-                         preprocessing=preprocessing_metadata(sam3, dinov3))
-    twice = Detector.from_bundle(bundle, DetectorConfig(tau_match=0.0, union_prompts=False))
-    thr = _threshold_for(twice, scene_rgb, n=20)
-    twice = Detector.from_bundle(bundle, DetectorConfig(tau_match=0.0, union_prompts=False, score_threshold=thr, chunk_size=1))
+    return pack_bundle(ObjectSetMemory(objects=objs, e_app=0.1, g_dis=0.4), tiny_export.graphs, path,
+                       {"sam3": {"source": "random-tiny", "random_weights": True}},
+                       tokenizer=tokenizer or tiny_export.tokenizer, preprocessing=preprocessing_metadata(sam3, dinov3))
+
+
+def _by_prompt(props, pid):
+    """(masks, boxes, scores) of the proposals prompt ``pid`` produced."""
+    sel = np.flatnonzero(props.prompt_ids == pid)
+    return props.masks[sel].unpack(), props.boxes_xyxy[sel], props.scores[sel]
+
+
+def test_union_merges_only_prompts_the_model_sees_identically(tiny_models, tiny_export, tmp_path, scene_rgb):
+    """Q is a set of what SAM 3 is fed: prompts with the same token ids and mask are decoded once, any
+    other pair is decoded apart, and every phrase's proposals are those it gets decoded alone. The
+    threshold lets every phrase keep proposals, so a wrong merge changes some phrase's proposals."""
+    from clon.runtime.detector import Detector, DetectorConfig
+    from clon.runtime.text import TextEncoder
+
+    bundle = _pack(tiny_models, tiny_export, tmp_path / "dup.clon",
+                   [["red disc", "red object", LONG_RED + "disc"], ["Red  Disc", "blue object", "red disc", LONG_RED + "bar"]])
+    twice = Detector.from_bundle(bundle, DetectorConfig(tau_match=0.0, union_prompts=False, chunk_size=1))
+    texts = [p.text for p in twice.prompts]
+    assert len(texts) == 9 and twice.prompt_ids.tolist() == list(range(9))
+    # the oracle: the bundle's own tokenizer says which prompts are the same model input
+    ids, mask = TextEncoder.from_bundle(twice.bundle).tokenize(texts)
+    first = {}
+    rep = [first.setdefault((ids[i].tobytes(), mask[i].tobytes()), i) for i in range(len(texts))]
+    red, red_spaced, red2 = texts.index("red disc"), texts.index("Red  Disc"), len(texts) - 1 - texts[::-1].index("red disc")
+    long_disc, long_bar = texts.index(LONG_RED + "disc"), texts.index(LONG_RED + "bar")
+    assert rep[red_spaced] == red_spaced  # case and spacing reach this byte-level BPE: other ids, not merged
+    assert rep[red2] == red and rep[long_bar] == long_disc  # same ids (the long pair after truncation): merged
+    assert sum(r == i for i, r in enumerate(rep)) == 7
+
+    scores = twice.proposer.score_matrix(scene_rgb, twice.prompt_ids, 1)
+    thr = float(np.sort(scores, axis=1)[:, -4].min())  # every prompt keeps >= 3 queries
+    alone, _ = twice.proposer.propose(scene_rgb, twice.prompt_ids, 1, thr)
     once = Detector.from_bundle(bundle, DetectorConfig(tau_match=0.0, score_threshold=thr, chunk_size=1))
-    assert len(twice.prompt_ids) == 6 and len(once.prompt_ids) == 5
+    merged, _ = once.proposer.propose(scene_rgb, once.prompt_ids, 1, thr)
+    for i, text in enumerate(texts):  # per phrase: its own proposals, under the prompt that was decoded for it
+        m_a, b_a, s_a = _by_prompt(alone, i)
+        m_u, b_u, s_u = _by_prompt(merged, rep[i])
+        assert len(s_a) >= 3, text
+        assert len(s_u) == len(s_a), f"{text!r}: {len(s_u)} proposals with the union, {len(s_a)} decoded alone"
+        np.testing.assert_array_equal(s_u, s_a, err_msg=text)
+        np.testing.assert_array_equal(b_u, b_a, err_msg=text)
+        np.testing.assert_array_equal(m_u, m_a, err_msg=text)
+    assert once.prompt_ids.tolist() == [i for i, r in enumerate(rep) if r == i]
+    assert once.proposer.last_info["decoder_calls"] == 7  # each merged pair decoded once
+
+    twice = Detector.from_bundle(bundle, DetectorConfig(tau_match=0.0, union_prompts=False, score_threshold=thr, chunk_size=1))
     a, b = twice(scene_rgb), once(scene_rgb)
-    assert once.proposer.last_info["decoder_calls"] == 5 and twice.proposer.last_info["decoder_calls"] == 6
-    assert len(b) > 0 and a.object_ids.tolist() == b.object_ids.tolist()
+    assert once.proposer.last_info["decoder_calls"] == 7 and twice.proposer.last_info["decoder_calls"] == 9
+    assert b.counts["prompts"] == 7 and len(b) > 0 and a.object_ids.tolist() == b.object_ids.tolist()
     np.testing.assert_array_equal(a.masks, b.masks)
-    np.testing.assert_allclose(a.scores, b.scores, atol=1e-6)
+    np.testing.assert_array_equal(a.scores, b.scores)
+
+
+def test_union_keys_are_the_decoder_input_bytes():
+    from clon.runtime.detector import decoder_input_keys, union_prompt_ids
+
+    rng = np.random.default_rng(0)
+    f = rng.standard_normal((5, 32, 8)).astype(np.float32)
+    m = np.ones((5, 32), np.int64)
+    f[3] = f[1]  # same features and mask: one prompt
+    f[2] = f[0]
+    m[2, -1] = 0  # same features, other mask: the decoder attends differently
+    f[4] = f[1]
+    f[4, 0, 0] = np.nextafter(f[1, 0, 0], np.inf)  # one ulp apart: another input
+    keys = decoder_input_keys(f, m)
+    assert union_prompt_ids(np.arange(5), keys).tolist() == [0, 1, 2, 4]
+    assert union_prompt_ids(np.array([3, 1, 0]), keys).tolist() == [3, 0]  # first occurrence kept
+    assert union_prompt_ids(np.array([0, 7]), keys).tolist() == [0, 7]  # no such row: the proposer names it
 
 
 def test_kept_per_prompt_calibrates_the_threshold_on_the_first_image(sam3_bundle, scene_rgb):
@@ -221,3 +280,76 @@ def test_clon_detect_meta_sidecar_and_scene_camera_image_id(sam3_bundle, scene_r
     assert main(["detect", str(named), "--bundle", str(sam3_bundle), "--depth", str(depth), "--camera", str(cam),
                  "--image-id", "3", "--out", str(tmp_path / "y.json"), "--kept-per-prompt", "2"]) == 0
     assert {r["image_id"] for r in json.loads((tmp_path / "y.json").read_text())} <= {3}
+
+
+def test_clon_detect_prints_each_detection_the_count_and_full_paths(sam3_bundle, scene_rgb, tmp_path, capsys, monkeypatch):
+    """One line per detection (name, score, box) and the count; "0 detections" with the --kept-per-prompt
+    hint on a random bundle at SAM 3's own threshold; the results file and its sidecar as full paths."""
+    from clon.cli import main
+
+    img = tmp_path / "000004.png"
+    cv2.imwrite(str(img), scene_rgb[..., ::-1])
+    monkeypatch.chdir(tmp_path)
+    assert main(["detect", str(img), "--bundle", str(sam3_bundle), "--out", "dets.json", "--tau-match", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "clon detect: 0 detections in 1 image(s)" in out and "\n  0 detections\n" in out
+    assert "hint: this bundle has RANDOM weights" in out and "--kept-per-prompt 10" in out
+    assert f"wrote {tmp_path / 'dets.json'} (BOP results) and {tmp_path / 'dets.meta.json'} (where they came from)" in out
+    assert main(["detect", str(img), "--bundle", str(sam3_bundle), "--out", "k.json", "--tau-match", "0",
+                 "--kept-per-prompt", "2"]) == 0
+    out = capsys.readouterr().out
+    recs = json.loads((tmp_path / "k.json").read_text())
+    rows = [line for line in out.splitlines() if line.startswith("  000004  ")]
+    assert recs and len(rows) == len(recs) and f"clon detect: {len(recs)} detections in 1 image(s)" in out
+    best = max(recs, key=lambda r: r["score"])
+    x, y, w, h = best["bbox"]
+    assert rows[0].split()[1] in ("red", "blue") and f"score {best['score']:.3f}" in rows[0]
+    assert f"box {x:.0f},{y:.0f},{x + w + 1:.0f},{y + h + 1:.0f}" in rows[0]  # x1/y1-exclusive; BOP's w is one less
+    assert "hint" not in out and f"{tmp_path / 'k.meta.json'}" in out
+
+
+def test_detect_summary_lines_are_capped_and_say_the_rest():
+    from clon.runtime.cli import MAX_SUMMARY_ROWS, summary_lines
+
+    rows = [f"  img  duck  score 0.5  box 0,0,1,1 #{k}" for k in range(MAX_SUMMARY_ROWS + 1)]
+    lines = summary_lines(rows, 120, random_weights=True, threshold_set=True)
+    assert len(lines) == MAX_SUMMARY_ROWS + 1 and lines[-1] == f"  ... and {120 - MAX_SUMMARY_ROWS} more (all are in the results file)"
+    assert summary_lines([], 0, random_weights=False, threshold_set=False) == ["  0 detections"]
+    assert len(summary_lines([], 0, random_weights=True, threshold_set=True)) == 1  # calibrated: no hint
+
+
+def test_a_bundle_tokenizer_that_cannot_feed_the_text_graph_is_a_one_line_error(tiny_models, tiny_export, tmp_path, scene_rgb, capsys):
+    """A bundle whose tokenizer.json maps a symbol past the text graph's embedding table: ``--add-prompt``
+    is refused before the graph runs, naming the id and the table size. A tokenizer that panics (a
+    Replace regex matching the empty string) is refused when the exporter embeds the prompts."""
+    from clon.cli import main
+    from clon.runtime.text import TextInputError, embedding_table_rows
+
+    rows = embedding_table_rows(tiny_export.graphs["sam3_text"])
+    tok = json.loads(tiny_export.tokenizer.read_text())
+    tok["model"]["vocab"]["Q"] = rows + 82
+    (tmp_path / "far").mkdir()
+    (tmp_path / "far" / "tokenizer.json").write_text(json.dumps(tok))
+    far_tokenizer = tmp_path / "far" / "tokenizer.json"
+    with pytest.raises(TextInputError, match=f"has id {rows + 82}, past the sam3_text embedding table"):
+        _pack(tiny_models, tiny_export, tmp_path / "refused.clon", [["red disc"], ["Q"]], far_tokenizer)
+    assert not (tmp_path / "refused.clon").exists()
+    # a bundle written by an exporter that did not check (the runtime must not trust the exporter)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("clon.runtime.text.embedding_table_rows", lambda graph: None)
+        bundle = _pack(tiny_models, tiny_export, tmp_path / "far.clon", [["red disc"], ["blue bar"]], far_tokenizer)
+    img = tmp_path / "000001.png"
+    cv2.imwrite(str(img), scene_rgb[..., ::-1])
+    capsys.readouterr()
+    assert main(["detect", str(img), "--bundle", str(bundle), "--add-prompt", "red ball", "--out", str(tmp_path / "d.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err
+    assert err.startswith("clon: error: ") and f"has id {rows + 82}, past the sam3_text embedding table ({rows} rows" in err
+
+    tok = json.loads(tiny_export.tokenizer.read_text())
+    tok["normalizer"] = {"type": "Replace", "pattern": {"Regex": "\\b"}, "content": "xx"}
+    (tmp_path / "panic").mkdir()
+    (tmp_path / "panic" / "tokenizer.json").write_text(json.dumps(tok))
+    with pytest.raises(TextInputError, match="cannot encode the phrases: PanicException"):
+        _pack(tiny_models, tiny_export, tmp_path / "panic.clon", [["red disc"], ["blue bar"]], tmp_path / "panic" / "tokenizer.json")
+    assert not (tmp_path / "panic.clon").exists()

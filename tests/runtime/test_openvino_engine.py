@@ -51,6 +51,20 @@ def test_bundle_session_runs_on_openvino_and_the_gate_passes(tiny_bundle):
     assert "gate passed" in report_lines(report)[-1]
 
 
+@pytest.mark.parametrize("compute", ["fp32", "auto"])  # auto: bf16 on AMX CPUs, what `clon bundle check-engine` runs
+def test_gate_on_random_weights_warns_and_never_passes_an_empty_comparison(tiny_bundle, compute):
+    """Random SAM 3 scores never reach 0.5: the kept-query check at 0.5 compares nothing and says so, and
+    the verdict rests on the calibrated comparison, with a random-weights warning on top."""
+    report = check_engine(tiny_bundle, SessionOptions(threads=2, engine="openvino", compute=compute), threshold=0.5)
+    lines = report_lines(report)
+    dec = report["graphs"][1]
+    assert report["random_weights"] and lines[0].startswith("WARNING: this bundle was built from RANDOM weights")
+    assert not dec["kept"]["compared"] and dec["kept"]["kept_fp32"] == dec["kept"]["kept"] == 0
+    assert dec["kept"]["calibrated"]["compared"] and dec["kept"]["calibrated"]["kept_fp32"] > 0
+    assert "not compared: 0 kept queries on both sides" in "\n".join(lines)
+    assert report["verdict"] == "passed" and lines[-1].startswith("gate passed (kept queries compared at the calibrated")
+
+
 def test_agreement_and_kept_check_catch_real_differences():
     a = np.linspace(-1, 1, 100)
     same = agreement(a, a)

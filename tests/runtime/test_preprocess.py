@@ -127,3 +127,38 @@ def test_clon_micro_preprocess_reports_the_dense_reference(capsys, tmp_path):
     assert [r["image_hw"] for r in rows] == [[40, 60], [200, 8]]
     assert all(r["max_diff_steps"] <= 1.0 + 1e-3 and r["speedup"] > 0 for r in rows)
     assert main(["micro", "--preprocess", "--frames", "60by40"]) == 2
+
+
+class _MetaSession:
+    """The metadata getter of an onnxruntime session, holding a crafted ``clon.preprocessing`` entry."""
+
+    def __init__(self, raw):
+        from clon.runtime.sessions import ModelMeta
+
+        self._meta = ModelMeta({} if raw is None else {"clon.preprocessing": raw})
+
+    def get_modelmeta(self):
+        return self._meta
+
+
+@pytest.mark.parametrize("raw,match", [
+    ('{"size": 32, "patch": 16, "size": 64}', r"metadata 'clon.preprocessing' is not valid JSON \(duplicate key 'size'\)"),
+    ("[" * 100_000, r"metadata 'clon.preprocessing' is not valid JSON \(.*recursion"),
+    ("{not json", "metadata 'clon.preprocessing' is not valid JSON"),
+    ('{"size": 1' + "0" * 400 + "}", r"'preprocessing.dinov3.size': expected an integer in \[16, 1024\]"),
+])
+def test_crafted_descriptor_graph_metadata_is_a_named_error(raw, match):
+    """The metadata was parsed with plain json: a duplicate key meant the last one, deep nesting raised
+    RecursionError, and bad JSON silently fell back to the default crop."""
+    from clon.artifacts.manifest import BundleError
+    from clon.runtime.preprocess import descriptor_prep_from_graph
+
+    with pytest.raises(BundleError, match=match):
+        descriptor_prep_from_graph(_MetaSession(raw))
+
+
+def test_descriptor_graph_metadata_is_read_or_defaulted():
+    from clon.runtime.preprocess import descriptor_prep_from_graph
+
+    assert descriptor_prep_from_graph(_MetaSession('{"size": 32, "patch": 16}')).grid == 2
+    assert descriptor_prep_from_graph(_MetaSession(None)).size == 224

@@ -7,6 +7,7 @@ In-process server on a toy bundle with a fixed proposal source (fast); memory is
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import socket
@@ -258,8 +259,25 @@ def test_slow_client_times_out_and_health_still_answers(served):
         closed = s.recv(4096)
         waited = time.monotonic() - t0
     assert waited < REQUEST_TIMEOUT + 1.5
-    assert closed == b"" or closed.startswith(b"HTTP/1.1 408"), closed
+    assert closed.startswith(b"HTTP/1.1 408") and b"request head not received within" in closed, closed
     assert health(port) == 200
+
+
+def test_slow_headers_on_a_keep_alive_connection_time_out(served):
+    """The second request's head is read by the worker: its deadline runs from that request's first byte."""
+    port, lines = served
+    import http.client
+
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(raw_request("GET", "/health", {}))
+        r = http.client.HTTPResponse(s, method="GET")
+        r.begin()
+        assert r.status == 200 and json.loads(r.read())["status"] == "ok"
+        s.sendall(b"GET /health HTTP/1.1\r\nHo")
+        t0 = time.monotonic()
+        answer = s.recv(4096)
+    assert time.monotonic() - t0 < REQUEST_TIMEOUT + 1.5
+    assert answer.startswith(b"HTTP/1.1 408") or answer == b"", answer
     assert any("too slow or idle" in line for line in lines)
 
 
@@ -294,24 +312,217 @@ def test_client_disconnect_is_one_log_line(served, capfd):
     assert health(port) == 200
 
 
-def test_connection_cap_answers_503_json(detector):
+# -------------------------------------------------------------------------------------- one hostile peer
+# Every client here is 127.0.0.1, the hostile one included: a prompt client must be served anyway.
+
+
+@contextlib.contextmanager
+def serving(detector, **limits):
+    """A server with its own ``ServerLimits`` (port, log lines); shut down on exit."""
     from clon.runtime.server import ServerLimits, make_server
 
-    server = make_server(detector, "127.0.0.1", 0, limits=ServerLimits(max_connections=2, request_timeout=2.0), log=lambda m: None)
+    lines: list[str] = []
+    server = make_server(detector, "127.0.0.1", 0, limits=ServerLimits(**limits), log=lines.append)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    port = server.server_address[1]
     try:
-        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(2)]
-        time.sleep(0.2)
-        status, body, headers = send_raw(port, raw_request("GET", "/health", {}), method="GET")
-        assert status == 503 and "too many connections" in body["error"] and headers["Retry-After"] == "1"
-        for s in idle:
-            s.close()
-        time.sleep(0.2)
-        assert health(port) == 200
+        yield server.server_address[1], lines
     finally:
         server.shutdown()
         server.server_close()
+
+
+class BlockingDetector:
+    """The toy detector, held in its call until ``gate`` is set (a request doing real work)."""
+
+    def __init__(self, det):
+        self.det, self.gate, self.calls = det, threading.Event(), 0
+
+    def __getattr__(self, name):
+        return getattr(self.det, name)
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        self.gate.wait(10)
+        return self.det(*args, **kwargs)
+
+
+def timed_post(port, body, timeout=10.0):
+    t0 = time.monotonic()
+    status = post_with_timeout(port, body, timeout)
+    return status, time.monotonic() - t0
+
+
+def post_with_timeout(port, body, timeout):
+    return send_raw(port, raw_request("POST", "/detect", {"Content-Type": "application/x-npz", "Content-Length": str(len(body))}, body), timeout=timeout)[0]
+
+
+def test_idle_connections_past_the_cap_leave_a_prompt_client_served(detector):
+    """Old server: each idle socket held one of max_connections threads; the rest got 503 at once."""
+    with serving(detector, max_connections=4, request_timeout=5.0, first_byte_timeout=5.0) as (port, _):
+        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(20)]
+        time.sleep(0.2)
+        try:
+            assert [timed_post(port, good_npz())[0] for _ in range(3)] == [200] * 3
+        finally:
+            for s in idle:
+                s.close()
+
+
+def test_slowloris_heads_past_the_cap_leave_a_prompt_client_served(detector):
+    """A request head trickling in stays in the lobby (no worker); old server: 503 to the good client."""
+    with serving(detector, max_connections=4, request_timeout=5.0) as (port, _):
+        slow = [socket.create_connection(("127.0.0.1", port)) for _ in range(20)]
+        for s in slow:
+            s.sendall(b"POST /detect HTTP/1.1\r\nContent-Le")
+        time.sleep(0.3)
+        try:
+            assert [timed_post(port, good_npz())[0] for _ in range(3)] == [200] * 3
+        finally:
+            for s in slow:
+                s.close()
+
+
+def test_first_byte_deadline_closes_a_silent_connection(detector):
+    with serving(detector, first_byte_timeout=0.3, request_timeout=5.0) as (port, _):
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+            t0 = time.monotonic()
+            assert s.recv(16) == b""
+            assert 0.25 < time.monotonic() - t0 < 1.5
+
+
+def test_a_prompt_client_displaces_an_idle_keep_alive_connection_when_full(detector):
+    """Both workers hold keep-alive connections between requests; a newcomer takes the longest idle."""
+    import http.client
+
+    with serving(detector, max_connections=2, request_timeout=5.0, first_byte_timeout=5.0) as (port, lines):
+        kept = []
+        for _ in range(2):
+            s = socket.create_connection(("127.0.0.1", port), timeout=5)
+            s.sendall(raw_request("GET", "/health", {}))
+            r = http.client.HTTPResponse(s, method="GET")
+            r.begin()
+            assert r.status == 200 and json.loads(r.read())["status"] == "ok"
+            kept.append(s)
+        time.sleep(0.1)
+        try:
+            assert timed_post(port, good_npz())[0] == 200
+            assert kept[0].recv(16) == b""  # the first (longest idle) was closed for it
+            assert any("idle connection closed" in line for line in lines), lines[-3:]
+        finally:
+            for s in kept:
+                s.close()
+
+
+def test_cap_answers_503_json_only_when_every_worker_does_real_work(detector):
+    blocking = BlockingDetector(detector)
+    with serving(blocking, max_connections=2, admission_timeout=0.5) as (port, _):
+        busy = [threading.Thread(target=post_with_timeout, args=(port, good_npz(), 15)) for _ in range(2)]
+        for t in busy:
+            t.start()
+        deadline = time.monotonic() + 5
+        while blocking.calls < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.2)  # the second request is queued behind the detection lock
+        t0 = time.monotonic()
+        status, body, headers = send_raw(port, raw_request("GET", "/health", {}), method="GET")
+        waited = time.monotonic() - t0
+        blocking.gate.set()
+        for t in busy:
+            t.join()
+        assert status == 503 and "every connection is in use" in body["error"] and headers["Retry-After"] == "1"
+        assert 0.4 < waited < 2.0  # it waited admission_timeout for a worker first
+        assert health(port) == 200
+
+
+def test_declared_but_unsent_bodies_hold_no_budget(detector):
+    """Old server: each body reserved its Content-Length before a byte arrived, so two declared 8 MiB
+    bodies sent at 1 byte/s took the whole 16 MiB budget and the good request waited for them."""
+    with serving(detector, max_body_bytes=8 << 20, body_budget_bytes=16 << 20, request_timeout=5.0) as (port, _):
+        slow = [socket.create_connection(("127.0.0.1", port)) for _ in range(3)]
+        for s in slow:
+            s.sendall(raw_request("POST", "/detect", {"Content-Type": "image/png", "Content-Length": str(8 << 20)}, b"\x89"))
+        time.sleep(0.3)
+        try:
+            for _ in range(3):
+                status, took = timed_post(port, good_npz(), timeout=10)
+                assert status == 200 and took < 2.0, (status, took)
+        finally:
+            for s in slow:
+                s.close()
+
+
+def test_full_budget_drops_the_slowest_body_for_a_faster_one(detector):
+    """A body that stalls after 300 KiB holds most of a 384 KiB budget; a prompt 230 KB request gets
+    the budget at once (the stalled one gets a 503) instead of waiting out its deadline."""
+    body = good_npz()
+    with serving(detector, max_body_bytes=384 << 10, body_budget_bytes=384 << 10, request_timeout=5.0) as (port, lines):
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            s.sendall(raw_request("POST", "/detect", {"Content-Type": "image/png", "Content-Length": str(380 << 10)}, bytes(300 << 10)))
+            time.sleep(0.5)
+            status, took = timed_post(port, body, timeout=10)
+            answer = s.recv(4096)
+        assert status == 200 and took < 2.0, (status, took)
+        assert answer.startswith(b"HTTP/1.1 503") and b"body budget is full" in answer, answer
+
+
+def test_displaceable_order_address_then_phase():
+    from clon.runtime.server import BODY, BUSY, HEADERS, IDLE, Conn, displaceable
+
+    now = 100.0
+    a = [Conn(None, "10.0.0.1", IDLE, since=now - 1), Conn(None, "10.0.0.1", BUSY, since=now - 50)]
+    b = [Conn(None, "10.0.0.2", BODY, since=now - 5, received=5),  # 1 B/s: slow
+         Conn(None, "10.0.0.2", HEADERS, since=now - 3),  # stalled head
+         Conn(None, "10.0.0.2", IDLE, since=now - 2), Conn(None, "10.0.0.2", IDLE, since=now - 9),
+         Conn(None, "10.0.0.2", HEADERS, since=now - 0.05),  # just started: never
+         Conn(None, "10.0.0.2", BODY, since=now - 5, received=50 << 20)]  # 10 MiB/s: never
+    got = displaceable(a + b, now, min_rate=1 << 20)
+    assert got == [b[3], b[2], b[1], b[0], a[0]]  # the address holding more goes first; busy never
+
+
+def test_budget_victim_only_a_slower_body():
+    from clon.runtime.server import BODY, BUSY, Conn, budget_victim
+
+    now = 10.0
+    me = Conn(None, "a", BODY, since=now - 1, received=1 << 20, held=1 << 20)
+    slow = Conn(None, "a", BODY, since=now - 8, received=800, held=800)
+    fast = Conn(None, "b", BODY, since=now - 1, received=8 << 20, held=8 << 20)
+    done = Conn(None, "c", BUSY, since=now - 9, received=0, held=4 << 20)
+    fresh = Conn(None, "d", BODY, since=now - 0.01, received=0, held=64 << 10)  # presumed prompt
+    min_rate = 1 << 20
+    assert budget_victim([me, slow, fast, done, fresh], me, now, min_rate) is slow
+    assert budget_victim([me, fast, done, fresh], me, now, min_rate) is None  # none under min_rate
+    assert budget_victim([slow, fast], fast, now, min_rate) is slow
+    assert budget_victim([slow, fresh], fresh, now, min_rate) is slow
+    assert budget_victim([slow, me], slow, now, min_rate) is None  # never a faster one
+
+
+@pytest.mark.parametrize("field,value", [("max_connections", 0), ("max_body_bytes", -1), ("request_timeout", float("nan")),
+                                         ("first_byte_timeout", 0), ("body_min_rate", float("inf")), ("max_waiting", 1.5),
+                                         ("admission_timeout", -1.0), ("decode_slots", True)])
+def test_server_limits_are_checked(field, value):
+    from clon.errors import ClonError
+    from clon.runtime.server import ServerLimits
+
+    with pytest.raises(ClonError, match=f"server limit {field}: expected"):
+        ServerLimits(**{field: value})
+
+
+def test_lobby_overflow_closes_the_oldest_waiting_first(detector):
+    with serving(detector, max_waiting=4, first_byte_timeout=5.0, request_timeout=5.0) as (port, _):
+        socks = []
+        for _ in range(8):
+            socks.append(socket.create_connection(("127.0.0.1", port), timeout=3))
+            time.sleep(0.05)
+        try:
+            time.sleep(0.2)
+            assert all(s.recv(16) == b"" for s in socks[:4])  # closed to keep 4 waiting
+            socks[-1].setblocking(False)
+            with pytest.raises(BlockingIOError):  # still open, still waiting
+                socks[-1].recv(16)
+            assert health(port) == 200
+        finally:
+            for s in socks:
+                s.close()
 
 
 # -------------------------------------------------------------------------------------- methods
