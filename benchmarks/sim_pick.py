@@ -115,9 +115,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import platform
 
-    from clon.robot.calibration import default_calibration
+    from clon.robot.motor_calibration import default_calibration
     from clon.robot.pick import PickConfig
-    from clon.robot.sim_pick import ORACLE_LABEL, run_sim_pick, summary_line
+    from clon.robot.sim.pick import ORACLE_LABEL, run_sim_pick, summary_line
 
     detect = label = None
     frame: dict = {}
@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.toy_runtime:
         import tempfile
 
-        from clon.robot.sim_runtime import toy_sim_bundle
+        from clon.robot.sim.runtime import toy_sim_bundle
 
         work = Path(tempfile.mkdtemp(prefix="clon-sim-toy-"))
         bundle = str(toy_sim_bundle(work / "toy_sim.clon", work_dir=work))

@@ -31,7 +31,7 @@ BANNER = (
     "SAM 3 and DINOv3 models. Its SAM 3 detections and AP mean nothing; the data path and the timings are real. "
     "Pass --sam3/--dinov3 checkpoints to `clon export` for real detections."
 )
-KEPT_PER_PROMPT = 10  # random SAM 3 scores stay below 0.5: keep ~10 queries per prompt (runtime/calibration.py)
+KEPT_PER_PROMPT = 10  # random SAM 3 scores stay below 0.5: keep ~10 queries per prompt (runtime/threshold_calibration.py)
 ORACLE_METHOD = "oracle"  # BOP method name of the oracle-proposal run (no '_' or '-')
 # what scores the oracle proposals: the real descriptor when its wheel is installed, else the colour histogram
 ORACLE_DESCRIPTORS = {"mobilenetv2-imagenet": "oracle proposals, real MobileNetV2 descriptor",

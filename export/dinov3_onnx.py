@@ -1,6 +1,6 @@
 """The descriptor graph -> ONNX: ImageNet-normalised S px CNOS crops -> (cls_token, patch_tokens).
 
-Any backbone of the seam (``export/descriptors.py``): DINOv3 ViT (class token + patch tokens, registers
+Any backbone of the seam (``export/descriptor_backbones.py``): DINOv3 ViT (class token + patch tokens, registers
 dropped) or MobileNetV2 (global average pool + final feature map). The graph keeps the ``dinov3`` slot
 name and signature of the bundle contract; the manifest's ``descriptor`` block says which backbone it is.
 """
@@ -14,7 +14,7 @@ import torch
 
 from clon.artifacts.manifest import GRAPH_SIGNATURES
 
-from .descriptors import as_descriptor
+from .descriptor_backbones import as_descriptor
 from .models import DINOV3_SIZE
 from .sam3_onnx import _metadata, export_graph
 

@@ -161,7 +161,7 @@ def pack_bundle(
     s_dis = cues.s_dis(prototypes)
 
     if sam3:
-        from clon.runtime.text import TextEncoder, embedding_table_rows
+        from clon.runtime.text_encoder import TextEncoder, embedding_table_rows
 
         encoder = TextEncoder(make_session(graphs["sam3_text"], options), tokenizer,
                               embedding_rows=embedding_table_rows(graphs["sam3_text"]))

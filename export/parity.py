@@ -165,10 +165,10 @@ def sam3_cases(sam3, tokenizer, phrases=PARITY_PHRASES, seed: int = 0) -> list[G
 
 
 def dinov3_cases(descriptor, batch: int = 3, seed: int = 0) -> list[GraphCase]:
-    """The descriptor graph's case (any backbone of ``export/descriptors.py``): a batch of example crops."""
+    """The descriptor graph's case (any backbone of ``export/descriptor_backbones.py``): a batch of example crops."""
     import torch
 
-    from .descriptors import as_descriptor
+    from .descriptor_backbones import as_descriptor
     from .dinov3_onnx import example_crops
 
     desc = as_descriptor(descriptor)
@@ -212,7 +212,7 @@ def parity_tokenizer(exported):
     """The exported tokenizer.json, read as the runtime will read it (or the tokenizer object given)."""
     tokenizer = getattr(exported, "tokenizer", None)
     if tokenizer is not None and not hasattr(tokenizer, "encode_batch"):
-        from clon.runtime.text import load_tokenizer
+        from clon.runtime.text_encoder import load_tokenizer
 
         tokenizer = load_tokenizer(tokenizer)
     return tokenizer

@@ -19,7 +19,7 @@ RANDOM_WARNING = "RANDOM WEIGHTS: this bundle's detections mean nothing; its tim
 class ExportOptions:
     sam3: str | None = None  # hub id or local dir
     dinov3: str | None = None
-    descriptor: str = "dinov3"  # export/descriptors.py DESCRIPTORS
+    descriptor: str = "dinov3"  # export/descriptor_backbones.py DESCRIPTORS
     random: str | None = None  # "tiny" | "full" | None (real weights)
     precision: str = "fp32"
     parity_tolerance: float | None = 1e-4  # None skips the check
@@ -50,7 +50,7 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
     SAM 3 is loaded. Parity computes transformers' outputs (sdpa, 2 prompts at a time), frees the model,
     then runs the graphs one session at a time (full size, peak RSS 17.7 -> 8.8 -> 5.7 GB:
     benchmarks/results/cpu_full/export_rss*.json)."""
-    from clon.export.descriptors import get_descriptor
+    from clon.export.descriptor_backbones import get_descriptor
     from clon.export.dinov3_onnx import dinov3_preprocessing
     from clon.export.models import free_model, get_sam3
     from clon.export.graphs import export_descriptor_graph, export_sam3_graphs

@@ -18,7 +18,7 @@ Modules, after LeRobot's ``motors/`` layout (vendor data apart from the bus, the
 
 The public names below are re-exported lazily (module ``__getattr__``), so ``import clon.robot`` (done by
 the ``clon`` CLI on start-up) stays standard-library only; ``from clon.robot import FeetechBus, BusError``
-imports ``clon.robot.bus`` (numpy, pyserial, scservo_sdk) at that point.
+imports ``clon.robot.feetech.bus`` (numpy, pyserial, scservo_sdk) at that point.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS: dict[str, tuple[str, ...]] = {
-    "bus": (
+    "feetech.bus": (
         "FeetechBus",
         "BusError",
         "PortNotFoundError",
@@ -40,7 +40,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "PortLostError",
         "TorqueOffError",
     ),
-    "calibration": (
+    "motor_calibration": (
         "Calibration",
         "MotorCalibration",
         "CalibrationError",
@@ -54,7 +54,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "check_against_bus",
         "run_calibration",
     ),
-    "control_table": ("Motor", "RegisterValueError"),
+    "feetech.control_table": ("Motor", "RegisterValueError"),
     "so101": ("SO101_MOTORS", "MOTOR_NAMES", "ARM_JOINTS"),
     "kinematics": ("fk", "solve_ik", "UnreachableError"),
     "camera": ("capture_frame", "CameraError"),
@@ -82,7 +82,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     ),
     # run_pick(args) is the CLI handler and shares its module's name, so only the detector factory is here.
     "run_pick": ("detection_source",),
-    "sim_bus": ("SimBus",),
+    "sim.bus": ("SimBus",),
 }
 _MODULE_OF: dict[str, str] = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_MODULE_OF)

@@ -175,8 +175,8 @@ def _count(text: str) -> int:
 
 # ---- handlers -------------------------------------------------------------------------------------
 def _scan(args) -> int:
-    from clon.robot.bus import FeetechBus
-    from clon.robot.control_table import BAUDRATES
+    from clon.robot.feetech.bus import FeetechBus
+    from clon.robot.feetech.control_table import BAUDRATES
     from clon.robot.so101 import SO101_MOTORS
 
     names = {m.id: m.name for m in SO101_MOTORS}
@@ -208,8 +208,8 @@ def _status(args) -> int:
     import time
 
     from clon.errors import ClonError
-    from clon.robot.bus import FeetechBus
-    from clon.robot.calibration import load_calibration
+    from clon.robot.feetech.bus import FeetechBus
+    from clon.robot.motor_calibration import load_calibration
     from clon.robot.telemetry import calibration_problems, format_table, preflight_problems, read_telemetry
 
     if not (math.isfinite(args.interval) and 0.0 <= args.interval <= 60.0):
@@ -240,8 +240,8 @@ def _recover(args) -> int:
     import math
 
     from clon.errors import ClonError
-    from clon.robot.bus import FeetechBus
-    from clon.robot.calibration import load_calibration
+    from clon.robot.feetech.bus import FeetechBus
+    from clon.robot.motor_calibration import load_calibration
     from clon.robot.recover import recover
 
     if not (math.isfinite(args.wait) and 0.0 <= args.wait <= 600.0):
@@ -270,8 +270,8 @@ def _recover(args) -> int:
 def _calibrate(args) -> int:
     import select
 
-    from clon.robot.bus import FeetechBus, TorqueOffError, torque_report
-    from clon.robot.calibration import run_calibration
+    from clon.robot.feetech.bus import FeetechBus, TorqueOffError, torque_report
+    from clon.robot.motor_calibration import run_calibration
 
     def wait(msg: str) -> None:
         input(msg)
@@ -311,7 +311,7 @@ def _calibrate(args) -> int:
 
 def _parse_fault(text: str) -> tuple[int, str, int]:
     from clon.errors import ClonError
-    from clon.robot.sim_bus import FAULTS
+    from clon.robot.sim.bus import FAULTS
 
     try:
         ident, rest = text.split(":", 1)
@@ -326,14 +326,14 @@ def _parse_fault(text: str) -> tuple[int, str, int]:
 def _sim_bus(args) -> int:
     import time
 
-    from clon.robot.calibration import default_calibration
+    from clon.robot.motor_calibration import default_calibration
     from clon.robot.so101 import SO101_MOTORS
-    from clon.robot.sim_bus import SimBus
+    from clon.robot.sim.bus import SimBus
 
     import math
 
     from clon.errors import ClonError
-    from clon.robot.control_table import BAUDRATES
+    from clon.robot.feetech.control_table import BAUDRATES
 
     if not (math.isfinite(args.speed) and 0 < args.speed <= 100_000):
         raise ClonError(f"--speed {args.speed}: expected a motor speed in (0, 100000] ticks/s")

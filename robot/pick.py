@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from clon.errors import ClonError
-from clon.robot.bus import BusError, MotorOverloadError, PortLostError, torque_report
-from clon.robot.calibration import Calibration, CalibrationRangeError
-from clon.robot.control_table import MAX_TICK, RegisterValueError, check_motion_register
+from clon.robot.feetech.bus import BusError, MotorOverloadError, PortLostError, torque_report
+from clon.robot.motor_calibration import Calibration, CalibrationRangeError
+from clon.robot.feetech.control_table import MAX_TICK, RegisterValueError, check_motion_register
 from clon.robot.kinematics import DOWN, GRASP_POINT, UnreachableError, fk, solve_ik, tool_point
 from clon.robot.so101 import ARM_JOINTS, ARM_OVERLOAD_PCT, GRIPPER_GRASP_TORQUE_LIMIT, GRIPPER_OVERLOAD_PCT
 from clon.robot.table_calibration import BaseToTable, TableCalibration

@@ -14,8 +14,8 @@ import time
 from collections.abc import Callable
 
 from clon.errors import ClonError
-from clon.robot.bus import TorqueOffError, torque_report
-from clon.robot.calibration import Calibration
+from clon.robot.feetech.bus import TorqueOffError, torque_report
+from clon.robot.motor_calibration import Calibration
 from clon.robot.so101 import RECOVER_TORQUE_LIMIT
 from clon.robot.telemetry import error_bits, preflight
 

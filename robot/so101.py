@@ -8,7 +8,7 @@ only says which servos make up the SO-101 and how LeRobot configures them, as in
 
 from __future__ import annotations
 
-from clon.robot.control_table import Motor
+from clon.robot.feetech.control_table import Motor
 
 # The SO-101 follower arm as LeRobot names it (ids 1..6).
 SO101_MOTORS: tuple[Motor, ...] = (

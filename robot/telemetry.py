@@ -13,8 +13,8 @@ import json
 from dataclasses import asdict, dataclass
 
 from clon.errors import ClonError
-from clon.robot.calibration import Calibration
-from clon.robot.control_table import (
+from clon.robot.motor_calibration import Calibration
+from clon.robot.feetech.control_table import (
     CURRENT_UNIT_MA,
     ERRBIT_ANGLE,
     ERRBIT_OVERCURRENT,

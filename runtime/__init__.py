@@ -8,8 +8,8 @@ The public names load on first use (PEP 562), so importing a submodule (or ``clo
 _EXPORTS = {
     "Detector": "clon.runtime.detector", "DetectorConfig": "clon.runtime.detector", "ConfigError": "clon.runtime.detector",
     "Detections": "clon.runtime.detections", "Proposals": "clon.runtime.proposals", "PackedMasks": "clon.runtime.masks",
-    "InputError": "clon.runtime.io", "read_image": "clon.runtime.io", "read_depth": "clon.runtime.io",
-    "read_camera": "clon.runtime.io",
+    "InputError": "clon.runtime.inputs", "read_image": "clon.runtime.inputs", "read_depth": "clon.runtime.inputs",
+    "read_camera": "clon.runtime.inputs",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -176,7 +176,7 @@ def build_detector(args):
 
 def _bop_input(inp: Path):
     """(dataset, scene_id or None) when ``inp`` is a BOP split folder or one scene folder of it, else None."""
-    from clon.runtime import io as rio
+    from clon.runtime import inputs as rio
 
     if not inp.exists():
         raise rio.InputError(f"{inp}: input not found")
@@ -203,7 +203,7 @@ def image_ids(files: list[Path], image_id: int | None) -> list[int | None]:
 
 def _file_jobs(args):
     """(scene_id, image_id, rgb_loader, depth_loader, K, name) for every image file of the input."""
-    from clon.runtime import io as rio
+    from clon.runtime import inputs as rio
 
     inp: Path = args.input
     files = rio.list_images(inp) if inp.is_dir() else [inp]

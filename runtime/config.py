@@ -52,7 +52,7 @@ class DetectorConfig:
     union_prompts: bool = True  # decode prompts with identical text features + mask once: Q is a set (paper Sec. 3.2)
     app_no_patch: str = "zero"  # proposal without a valid patch: S_app = 0 (SAM-6D) | "drop" the cue (see scoring)
     # random-weight bundles: set score_threshold on the first image so ~K queries per prompt pass
-    # (runtime/calibration.py; same rule as clon bench). None: keep score_threshold (real weights: 0.5)
+    # (runtime/threshold_calibration.py; same rule as clon bench). None: keep score_threshold (real weights: 0.5)
     kept_per_prompt: float | None = None
 
     def __post_init__(self) -> None:

@@ -62,7 +62,7 @@ class Detections:
     random_weights: bool = False
     image_hw: tuple[int, int] = (0, 0)
     source: str = "sam3"  # what made the proposals: "sam3" or a proposal source's label (e.g. the eval oracle)
-    calibration: dict | None = None  # the calibrated SAM 3 threshold (runtime/calibration.py), if one was used
+    calibration: dict | None = None  # the calibrated SAM 3 threshold (runtime/threshold_calibration.py), if one was used
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])

@@ -22,11 +22,11 @@ import numpy as np
 
 from clon.artifacts.manifest import GENERIC_OBJECT_ID, Manifest, PromptEntry
 from clon.errors import ClonError
-from clon.runtime import calibration, scoring
+from clon.runtime import scoring, threshold_calibration
 from clon.runtime.descriptors import DescriptorExtractor, mask_boxes
 from clon.runtime.detections import TIMING_KEYS, Detections
 from clon.runtime.config import PROMPT_SETS, ConfigError, DetectorConfig  # noqa: F401 (DetectorConfig, ConfigError: public here too)
-from clon.runtime.io import InputError, check_depth, check_K, check_rgb
+from clon.runtime.inputs import InputError, check_depth, check_K, check_rgb
 from clon.runtime.nms import mask_nms
 from clon.runtime.proposals import Proposals
 
@@ -230,7 +230,7 @@ class Detector:
         if self.proposer is None or not hasattr(self.proposer, "add_prompts"):
             raise ConfigError("add_prompt needs the bundle's SAM 3 proposer (not available with a proposal_source)")
         if self._text_encoder is None:
-            from clon.runtime.text import TextEncoder
+            from clon.runtime.text_encoder import TextEncoder
 
             self._text_encoder = TextEncoder.from_bundle(self.bundle, self.session_options)
         features, mask = self._text_encoder.embed([text])
@@ -250,12 +250,12 @@ class Detector:
 
     def calibrate(self, rgb: np.ndarray) -> dict:
         """Set the SAM 3 threshold so ~``config.kept_per_prompt`` queries per prompt pass on ``rgb``
-        (runtime/calibration.py); states it through ``self.log``. Needs the SAM 3 proposer."""
+        (runtime/threshold_calibration.py); states it through ``self.log``. Needs the SAM 3 proposer."""
         if self.proposer is None:
             raise ConfigError("kept_per_prompt calibrates SAM 3 scores; this detector uses a proposal_source")
         scores = self.proposer.score_matrix(rgb, self.prompt_ids, int(self.config.chunk_size))
-        self.calibration = calibration.calibration_record(scores, float(self.config.kept_per_prompt))
-        self.log(f"clon: {calibration.describe(self.calibration)}"
+        self.calibration = threshold_calibration.calibration_record(scores, float(self.config.kept_per_prompt))
+        self.log(f"clon: {threshold_calibration.describe(self.calibration)}"
                  + (" - RANDOM WEIGHTS: detections are meaningless" if self.random_weights else ""))
         return self.calibration
 

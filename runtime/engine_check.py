@@ -8,7 +8,7 @@ threshold; a query kept by one and not the other is allowed only within ``SCORE_
 threshold (a score that close may flip under any rounding). A check that compared nothing (no query
 passes the threshold on either side, as with random weights, or real ones on the synthetic frame) is
 never a pass: the kept queries are then compared at a threshold calibrated on the fp32 scores to keep
-``CALIBRATED_KEPT_PER_PROMPT`` per prompt (``runtime/calibration.py``, the rule of ``--kept-per-prompt``),
+``CALIBRATED_KEPT_PER_PROMPT`` per prompt (``runtime/threshold_calibration.py``, the rule of ``--kept-per-prompt``),
 and the report says so.
 """
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clon.runtime.calibration import calibrated_threshold
+from clon.runtime.threshold_calibration import calibrated_threshold
 from clon.runtime.proposals import query_scores
 from clon.runtime.sessions import SessionOptions, bundle_session
 

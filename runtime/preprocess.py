@@ -24,7 +24,7 @@ CNOS crop (the same for scene proposals and rendered templates so they are compa
 Patch validity (SAM-6D): the mask goes through the same crop/resize/pad; a 16 x 16 patch is valid
 when its mean mask coverage is > 0.5.
 
-Input images are validated once, by ``clon.runtime.io.check_rgb`` (the caller's job: the detector
+Input images are validated once, by ``clon.runtime.inputs.check_rgb`` (the caller's job: the detector
 does it per image); nothing here re-validates them.
 """
 
@@ -162,7 +162,7 @@ def resize_uint8(rgb: np.ndarray, size: int) -> np.ndarray:
 
 
 def preprocess(rgb: np.ndarray, prep: Sam3Preprocessing = Sam3Preprocessing()) -> np.ndarray:
-    """Checked RGB uint8 [H,W,3] (``clon.runtime.io.check_rgb``) -> pixel_values float32 [1,3,S,S]."""
+    """Checked RGB uint8 [H,W,3] (``clon.runtime.inputs.check_rgb``) -> pixel_values float32 [1,3,S,S]."""
     x = resize_aa(rgb, (prep.size, prep.size))
     return _quantise_normalise(x, np.asarray(prep.mean, np.float64), np.asarray(prep.std, np.float64))
 

@@ -10,7 +10,7 @@ import numpy as np
 from clon.artifacts.manifest import GRAPH_SIGNATURES, SAM3_RUNTIME_GRAPHS, TEXT_LEN, Sam3Preprocessing
 from clon.errors import ClonError
 from clon.runtime.config import DEFAULT_CHUNK
-from clon.runtime.io import check_rgb
+from clon.runtime.inputs import check_rgb
 from clon.runtime.masks import PackedMasks
 
 
@@ -149,7 +149,7 @@ class Sam3Proposer:
 
     def score_matrix(self, rgb: np.ndarray, prompt_ids=None, chunk_size: int = DEFAULT_CHUNK) -> np.ndarray:
         """Every query's score [P,Q] for ``prompt_ids`` on ``rgb`` (no mask head): what threshold
-        calibration (runtime/calibration.py) ranks. ``rgb`` must already have passed ``check_rgb``."""
+        calibration (runtime/threshold_calibration.py) ranks. ``rgb`` must already have passed ``check_rgb``."""
         from clon.runtime.preprocess import preprocess
 
         ids = self._check_ids(prompt_ids)
@@ -170,7 +170,7 @@ class Sam3Proposer:
                 checked: bool = False):
         """rgb uint8 [H,W,3] -> (Proposals pooled over prompts, timings {stage: seconds}).
 
-        The image goes through ``clon.runtime.io.check_rgb`` unless ``checked`` says the caller already
+        The image goes through ``clon.runtime.inputs.check_rgb`` unless ``checked`` says the caller already
         did (the detector validates each image once)."""
         from clon.runtime.preprocess import preprocess
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from clon import decode_check as _dc
 from clon.decode_check import MAX_BITS, MAX_CHANNELS, ImageHeader  # noqa: F401 (this module's API)
-from clon.runtime.io import InputError
+from clon.runtime.inputs import InputError
 
 
 def image_header(data: bytes, name: str) -> ImageHeader:

@@ -54,7 +54,7 @@ from urllib.parse import parse_qs, urlparse
 import numpy as np
 
 from clon.errors import ClonError
-from clon.runtime.io import InputError, decode_image_bytes
+from clon.runtime.inputs import InputError, decode_image_bytes
 from clon.runtime.safe_decode import open_npz, read_member
 
 DEFAULT_HOST = "127.0.0.1"

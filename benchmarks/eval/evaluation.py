@@ -54,7 +54,7 @@ def source_labels(random_weights: bool | None = None, oracle: bool = False) -> l
 
 
 def calibration_label(calibration: dict | None) -> list[str]:
-    """The label of detections made at a calibrated SAM 3 threshold (``runtime/calibration.py``)."""
+    """The label of detections made at a calibrated SAM 3 threshold (``runtime/threshold_calibration.py``)."""
     if not calibration:
         return []
     thr = calibration.get("threshold")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from clon.benchmarks.latency.machine import peak_rss_gb, reset_peak_rss, rss_gb
-from clon.benchmarks.latency.paths import session_options
+from clon.benchmarks.latency.variants import session_options
 
 
 def decoder_memory_probe(bundle, rgb: np.ndarray, spec: dict) -> dict:

@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from clon.benchmarks.latency.constants import RANDOM_NOTE, prompts_for
-from clon.benchmarks.latency.paths import session_options
+from clon.benchmarks.latency.variants import session_options
 from clon.benchmarks.latency.progress import progress
 from clon.benchmarks.latency.synthetic import write_bench_bundle
 

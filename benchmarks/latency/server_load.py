@@ -68,7 +68,7 @@ def toy_proposals(rgb: np.ndarray):
 def toy_server_bundle(out: str | os.PathLike) -> Path:
     """A two-object toy bundle from synthetic templates (coloured squares); needs onnx (build side)."""
     from clon.artifacts.object_set import Templates
-    from clon.benchmarks.toy import toy_bundle
+    from clon.export.toy_bundle import toy_bundle
 
     out = Path(out)
     K = np.array([[200.0, 0, 64], [0, 200.0, 64], [0, 0, 1]])

@@ -93,7 +93,7 @@ def _prompt_features(graph_text: Path, tokenizer_path: Path, texts: list[str], s
     """Prompt text features through the bundle's own text graph (runtime TextEncoder when present)."""
     from clon.runtime.sessions import make_session
 
-    from clon.runtime.text import TextEncoder
+    from clon.runtime.text_encoder import TextEncoder
 
     return TextEncoder(make_session(graph_text, session_options), tokenizer_path).embed(texts)
 

@@ -7,11 +7,11 @@ import time
 
 import numpy as np
 
-from clon.benchmarks.latency.calibration import calibrate
+from clon.benchmarks.latency.threshold import calibrate
 from clon.benchmarks.latency.constants import IMAGE_HW, KEPT_PER_PROMPT, STAGES, prompts_for
 from clon.benchmarks.latency.machine import gpu_memory_gb, peak_rss_gb, reset_peak_rss, rss_gb
 from clon.benchmarks.latency.memory_probe import decoder_memory_probe
-from clon.benchmarks.latency.paths import session_options, build_path, floor_pass
+from clon.benchmarks.latency.variants import session_options, build_path, floor_pass
 from clon.benchmarks.latency.progress import progress
 from clon.benchmarks.latency.stats import non_network_share, summarise
 from clon.benchmarks.latency.synthetic import subset_bundle, synthetic_scene

@@ -12,7 +12,7 @@ from clon.artifacts.manifest import BUNDLE_SCHEMA, MANIFEST, BundleError, parse_
 
 @pytest.fixture(scope="module")
 def manifest(tmp_path_factory):
-    from clon.benchmarks.toy import minimal_bundle
+    from clon.export.toy_bundle import minimal_bundle
 
     path = minimal_bundle(tmp_path_factory.mktemp("b") / "m.clon")
     with zipfile.ZipFile(path) as zf:

@@ -90,7 +90,7 @@ def _bundle(tmp_path, n_objects=3, order=None):
     from clon.artifacts.bundle import read_bundle
     from clon.artifacts.manifest import ObjectEntry
     from clon.export.pack import cue_record, write_packed
-    from clon.benchmarks.toy import toy_dinov3_graph
+    from clon.export.toy_bundle import toy_dinov3_graph
 
     memory = latency.synthetic_memory(n_objects)
     prompts = latency.synthetic_prompts(memory)

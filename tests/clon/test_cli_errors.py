@@ -225,7 +225,7 @@ def test_onboard_plausible_object_size_does_not_warn(tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------- broken pipe
 def test_bundle_inspect_json_into_head_exits_quietly(tmp_path):
-    from clon.benchmarks.toy import minimal_bundle
+    from clon.export.toy_bundle import minimal_bundle
 
     # a manifest larger than a pipe's buffer, so the writer is still writing when head has gone
     bundle = minimal_bundle(tmp_path / "b.clon", extra_manifest={"padding": ["x" * 100] * 2000}, work_dir=tmp_path)
@@ -346,7 +346,7 @@ def _crafted_bundle(tmp_path, edit=None, text_edit=None):
     import json
     import zipfile
 
-    from clon.benchmarks.toy import minimal_bundle
+    from clon.export.toy_bundle import minimal_bundle
 
     src = minimal_bundle(tmp_path / "src.clon", work_dir=tmp_path)
     with zipfile.ZipFile(src) as zin:

@@ -9,7 +9,7 @@ import weakref
 def test_each_torch_model_is_freed_before_its_graph_sessions(cube_set, tmp_path, monkeypatch):
     """Full size, the SAM 3 parity step peaked at 8.8-9.2 GB with the torch model (3.4 GB) and a graph session
     in memory at once. Every onnxruntime session that parity opens must now find the torch model gone."""
-    import clon.export.descriptors as descriptors
+    import clon.export.descriptor_backbones as descriptors
     import clon.export.models as models
     import clon.export.parity as parity
     from clon.artifacts.bundle import read_bundle

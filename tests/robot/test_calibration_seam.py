@@ -9,8 +9,8 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from clon.robot.bus import FeetechBus
-from clon.robot.calibration import (
+from clon.robot.feetech.bus import FeetechBus
+from clon.robot.motor_calibration import (
     Calibration,
     CalibrationError,
     MotorCalibration,
@@ -22,8 +22,8 @@ from clon.robot.calibration import (
     unwrap_range,
     write_to_bus,
 )
-from clon.robot.control_table import RegisterValueError, encode_register
-from clon.robot.sim_bus import SimBus
+from clon.robot.feetech.control_table import RegisterValueError, encode_register
+from clon.robot.sim.bus import SimBus
 
 MIDDLE = {1: 4095, 2: 12, 3: 2500, 4: 2200, 5: 1000, 6: 2600}  # shoulder_pan/lift mounted at the seam
 

@@ -11,10 +11,10 @@ from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from clon.errors import ClonError  # noqa: E402
-from clon.robot.bus import FeetechBus  # noqa: E402
-from clon.robot.calibration import default_calibration  # noqa: E402
+from clon.robot.feetech.bus import FeetechBus  # noqa: E402
+from clon.robot.motor_calibration import default_calibration  # noqa: E402
 from clon.robot.pick import PickConfig, execute  # noqa: E402
-from clon.robot.sim_bus import SimBus, status_packet  # noqa: E402
+from clon.robot.sim.bus import SimBus, status_packet  # noqa: E402
 from clon.robot.so101 import SO101_MOTORS  # noqa: E402
 
 CAL = default_calibration()
@@ -98,7 +98,7 @@ def test_corrupt_replies_give_named_errors_and_never_an_out_of_calibration_goal(
 
 # ---- calibration files: whatever the numbers (seam-crossing ranges, duplicate keys), a file either loads into
 # a calibration every motor's EPROM can store, or is a named CalibrationError; never a ValueError mid-write ----
-from clon.robot.calibration import CalibrationError, eprom_plan, load_calibration  # noqa: E402
+from clon.robot.motor_calibration import CalibrationError, eprom_plan, load_calibration  # noqa: E402
 
 _tick = st.one_of(st.integers(0, 4095), st.integers(-5000, 9000))
 _motor_entry = st.fixed_dictionaries({

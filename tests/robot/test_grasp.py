@@ -15,7 +15,7 @@ from clon.robot.grasp import (
     wrap_half_turn,
 )
 from clon.robot.kinematics import DOWN, solve_ik
-from clon.robot.sim_scene import camera_homography
+from clon.robot.sim.scene import camera_homography
 
 cv2 = pytest.importorskip("cv2")
 
@@ -131,9 +131,9 @@ def test_roll_for_jaw_yaw_turns_the_jaws_to_the_wanted_yaw(want):
 
 
 def _scene_grasp(**kw):
-    from clon.robot.calibration import default_calibration
+    from clon.robot.motor_calibration import default_calibration
     from clon.robot.pick import choose_grasp, locate_target
-    from clon.robot.sim_scene import SIM_BASE, ColourStandInDetector, render_scene
+    from clon.robot.sim.scene import SIM_BASE, ColourStandInDetector, render_scene
     from clon.robot.table_calibration import DEFAULT_LAYOUT, calibrate_table
 
     scene = render_scene((0.22, 0.17), target_size=0.06, target_width=0.025, yaw_deg=15.0)
@@ -146,7 +146,7 @@ def _scene_grasp(**kw):
 
 def test_pick_plan_closes_the_jaws_across_the_detected_boxs_short_side():
     from clon.robot.pick import PickConfig, plan_pick
-    from clon.robot.sim_scene import SIM_BASE
+    from clon.robot.sim.scene import SIM_BASE
 
     g, xy, cal = _scene_grasp()
     assert abs(wrap_half_turn(g.close_yaw_table_deg - 105.0)) < 2.0  # long side at 15 deg

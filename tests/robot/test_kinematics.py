@@ -14,8 +14,8 @@ mujoco = pytest.importorskip("mujoco", reason="the 'sim' extra (mujoco) is not i
 
 @pytest.fixture(scope="module")
 def arm():
-    from clon.robot.calibration import default_calibration
-    from clon.robot.sim_arm import SimArm
+    from clon.robot.motor_calibration import default_calibration
+    from clon.robot.sim.arm import SimArm
 
     return SimArm(default_calibration())
 

@@ -5,11 +5,11 @@ import time
 
 import pytest
 
-from clon.robot.bus import MotorOverloadError
-from clon.robot.calibration import default_calibration
+from clon.robot.feetech.bus import MotorOverloadError
+from clon.robot.motor_calibration import default_calibration
 from clon.robot.pick import PickConfig, PickConfigError, execute, goals_for, interpolate, joints_from_bus, plan_pick
 from clon.robot.recover import RecoverError, recover
-from clon.robot.sim_scene import SIM_BASE
+from clon.robot.sim.scene import SIM_BASE
 from clon.robot.so101 import SO101_MOTORS
 from clon.robot.telemetry import PreflightError, preflight
 

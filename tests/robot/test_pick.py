@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from clon.robot.bus import ChecksumError, FeetechBus, MotorNotRespondingError, MotorOverloadError
-from clon.robot.calibration import JointLimitError, default_calibration, write_to_bus
+from clon.robot.feetech.bus import ChecksumError, FeetechBus, MotorNotRespondingError, MotorOverloadError
+from clon.robot.motor_calibration import JointLimitError, default_calibration, write_to_bus
 from clon.robot.kinematics import UnreachableError
 from clon.robot.pick import (
     NoDetectionError,
@@ -21,8 +21,8 @@ from clon.robot.pick import (
     locate_target,
     plan_pick,
 )
-from clon.robot.sim_bus import SimBus
-from clon.robot.sim_scene import SIM_BASE, ColourStandInDetector, render_scene
+from clon.robot.sim.bus import SimBus
+from clon.robot.sim.scene import SIM_BASE, ColourStandInDetector, render_scene
 from clon.robot.so101 import ARM_JOINTS, SO101_MOTORS
 from clon.robot.table_calibration import DEFAULT_LAYOUT, calibrate_table
 

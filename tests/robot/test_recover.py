@@ -26,8 +26,8 @@ TIMEOUT_S = 60
 DRIVE_AND_DIE = """
 import os, signal, sys
 from clon.errors import ClonError
-from clon.robot.bus import FeetechBus
-from clon.robot.calibration import load_calibration
+from clon.robot.feetech.bus import FeetechBus
+from clon.robot.motor_calibration import load_calibration
 cal = load_calibration(sys.argv[2])
 bus = FeetechBus(sys.argv[1], calibration=cal, min_timeout_ms=100)
 bus.connect()
@@ -160,7 +160,7 @@ def test_error_that_outlives_torque_off_is_a_one_line_power_cycle_error_and_stay
 def test_status_and_recover_connect_in_process_with_a_latched_error(sim, tmp_path, capsys):
     """The same path without subprocesses (fast, and under coverage): a bus connected after the trip."""
     from clon.cli import main
-    from clon.robot.calibration import default_calibration
+    from clon.robot.motor_calibration import default_calibration
 
     cal_path = default_calibration().save(tmp_path / "cal.json")
     bus = sim.calibrated_bus(default_calibration())

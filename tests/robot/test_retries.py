@@ -2,11 +2,11 @@
 
 import pytest
 
-from clon.robot.bus import ChecksumError, MotorNotRespondingError
-from clon.robot.calibration import default_calibration
+from clon.robot.feetech.bus import ChecksumError, MotorNotRespondingError
+from clon.robot.motor_calibration import default_calibration
 from clon.robot.pick import PickConfig, execute, goals_for, interpolate, joints_from_bus, plan_pick
-from clon.robot.sim_bus import SimBus
-from clon.robot.sim_scene import SIM_BASE
+from clon.robot.sim.bus import SimBus
+from clon.robot.sim.scene import SIM_BASE
 from clon.robot.so101 import SO101_MOTORS
 
 CAL = default_calibration()

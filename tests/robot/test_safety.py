@@ -7,15 +7,15 @@ import termios
 import pytest
 
 from clon.errors import ClonError
-from clon.robot.bus import BusError, FeetechBus, PortLostError
-from clon.robot.calibration import (
+from clon.robot.feetech.bus import BusError, FeetechBus, PortLostError
+from clon.robot.motor_calibration import (
     CalibrationError,
     CalibrationRangeError,
     default_calibration,
     load_calibration,
     write_to_bus,
 )
-from clon.robot.control_table import RegisterValueError
+from clon.robot.feetech.control_table import RegisterValueError
 from clon.robot.pick import MotionInterrupted, PickConfig, PickConfigError, execute
 from clon.robot.so101 import SO101_MOTORS
 
@@ -236,8 +236,8 @@ def test_errors_are_clon_errors():
 
 
 def test_short_status_packet_is_a_checksum_error_never_a_silent_position(sim):
-    from clon.robot.bus import ChecksumError
-    from clon.robot.sim_bus import status_packet
+    from clon.robot.feetech.bus import ChecksumError
+    from clon.robot.sim.bus import status_packet
 
     bus = _bus(sim)
     sim.reply_filter = lambda reply: status_packet(3, 0, b"\x01")  # checksum-valid, 1 of the 2 bytes asked

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from clon.robot.sim_scene import SIM_BASE, render_scene
+from clon.robot.sim.scene import SIM_BASE, render_scene
 from clon.robot.table_calibration import (
     DEFAULT_LAYOUT,
     BaseToTable,

@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from clon.robot.calibration import default_calibration
-from clon.robot.control_table import ERRBIT_OVERHEAT
+from clon.robot.motor_calibration import default_calibration
+from clon.robot.feetech.control_table import ERRBIT_OVERHEAT
 from clon.robot.pick import PickConfig, execute
 from clon.robot.so101 import SO101_MOTORS
 from clon.robot.telemetry import PreflightError, error_bits, preflight, read_telemetry

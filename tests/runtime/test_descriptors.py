@@ -9,7 +9,7 @@ from clon.runtime.descriptors import DescriptorExtractor
 from clon.artifacts.manifest import DescriptorPreprocessing
 from clon.runtime.preprocess import cnos_crop, crop_box, resize_aa, scaled_size
 from clon.runtime.sessions import make_session
-from clon.benchmarks.toy import toy_dinov3_graph
+from clon.export.toy_bundle import toy_dinov3_graph
 
 LSB = 1.0 / 255.0
 

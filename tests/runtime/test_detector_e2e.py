@@ -14,10 +14,10 @@ from clon.artifacts.bop_results import read_results, validate_results
 from clon.artifacts.object_set import Templates
 from clon.runtime.detections import TIMING_KEYS
 from clon.runtime.detector import ConfigError, Detector, DetectorConfig, select_prompts
-from clon.runtime.io import InputError
+from clon.runtime.inputs import InputError
 from clon.runtime.proposals import Proposals
 from clon.artifacts.manifest import PromptEntry
-from clon.benchmarks.toy import toy_bundle
+from clon.export.toy_bundle import toy_bundle
 from clon.runtime.viz import write_overlay
 
 W, H = 320, 240

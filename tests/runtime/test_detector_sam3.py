@@ -99,7 +99,7 @@ def test_prompt_sets_and_runtime_prompt(sam3_bundle, scene_rgb):
     pid = det.add_prompt("shiny red thing", obj_id=1)
     assert pid == 6 and det.prompt_ids.tolist() == [0, 1, 6]
     # the new phrase's features come from the bundle's text graph: same as embedding a bundle phrase
-    from clon.runtime.text import TextEncoder
+    from clon.runtime.text_encoder import TextEncoder
 
     enc = TextEncoder.from_bundle(det.bundle)
     f, m = enc.embed(["red disc"])
@@ -166,7 +166,7 @@ def test_union_merges_only_prompts_the_model_sees_identically(tiny_models, tiny_
     other pair is decoded apart, and every phrase's proposals are those it gets decoded alone. The
     threshold lets every phrase keep proposals, so a wrong merge changes some phrase's proposals."""
     from clon.runtime.detector import Detector, DetectorConfig
-    from clon.runtime.text import TextEncoder
+    from clon.runtime.text_encoder import TextEncoder
 
     bundle = _pack(tiny_models, tiny_export, tmp_path / "dup.clon",
                    [["red disc", "red object", LONG_RED + "disc"], ["Red  Disc", "blue object", "red disc", LONG_RED + "bar"]])
@@ -323,7 +323,7 @@ def test_a_bundle_tokenizer_that_cannot_feed_the_text_graph_is_a_one_line_error(
     is refused before the graph runs, naming the id and the table size. A tokenizer that panics (a
     Replace regex matching the empty string) is refused when the exporter embeds the prompts."""
     from clon.cli import main
-    from clon.runtime.text import TextInputError, embedding_table_rows
+    from clon.runtime.text_encoder import TextInputError, embedding_table_rows
 
     rows = embedding_table_rows(tiny_export.graphs["sam3_text"])
     tok = json.loads(tiny_export.tokenizer.read_text())
@@ -336,7 +336,7 @@ def test_a_bundle_tokenizer_that_cannot_feed_the_text_graph_is_a_one_line_error(
     assert not (tmp_path / "refused.clon").exists()
     # a bundle written by an exporter that did not check (the runtime must not trust the exporter)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("clon.runtime.text.embedding_table_rows", lambda graph: None)
+        mp.setattr("clon.runtime.text_encoder.embedding_table_rows", lambda graph: None)
         bundle = _pack(tiny_models, tiny_export, tmp_path / "far.clon", [["red disc"], ["blue bar"]], far_tokenizer)
     img = tmp_path / "000001.png"
     cv2.imwrite(str(img), scene_rgb[..., ::-1])

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clon.runtime.calibration import calibrated_threshold, calibration_record
+from clon.runtime.threshold_calibration import calibrated_threshold, calibration_record
 from clon.runtime.config import ConfigError, DetectorConfig
 
 
@@ -80,7 +80,7 @@ def test_image_ids_from_flag_or_numeric_names():
 
 
 def test_scene_camera_error_names_the_flag():
-    from clon.runtime.io import InputError, parse_camera
+    from clon.runtime.inputs import InputError, parse_camera
 
     entry = {"cam_K": [1, 0, 0, 0, 1, 0, 0, 0, 1]}
     with pytest.raises(InputError, match="--image-id"):

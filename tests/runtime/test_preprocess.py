@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from clon.benchmarks.latency.micro import aa_weights_dense, preprocess_dense, resize_uint8_dense, synthetic_frame
-from clon.runtime.io import InputError
+from clon.runtime.inputs import InputError
 from clon.artifacts.manifest import Sam3Preprocessing
 from clon.runtime.preprocess import aa_band, preprocess, resize_aa, resize_uint8
 
@@ -100,7 +100,7 @@ def test_normalisation_and_layout():
 
 
 def test_one_validator_for_images():
-    """Images are checked by ``clon.runtime.io.check_rgb`` only; the old second validator is gone."""
+    """Images are checked by ``clon.runtime.inputs.check_rgb`` only; the old second validator is gone."""
     import importlib.util
 
     import clon.runtime.preprocess as pp
@@ -108,7 +108,7 @@ def test_one_validator_for_images():
     assert importlib.util.find_spec("clon.runtime.sam3_preprocess") is None
     assert importlib.util.find_spec("clon.runtime.resize") is None
     assert not hasattr(pp, "check_rgb") and not hasattr(pp, "ImageInputError")
-    from clon.runtime.io import check_rgb
+    from clon.runtime.inputs import check_rgb
 
     with pytest.raises(InputError, match="uint8"):
         check_rgb(np.zeros((20, 20, 3), np.float64))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from clon.runtime.proposals import ProposerError, Sam3Proposer, query_scores
-from clon.runtime.io import InputError
+from clon.runtime.inputs import InputError
 from clon.artifacts.manifest import Sam3Preprocessing
 from clon.runtime.preprocess import preprocess
 
@@ -23,7 +23,7 @@ def _image(h=90, w=130, seed=0):
 
 @pytest.fixture(scope="module")
 def proposer(tiny_sessions, tiny_export):
-    from clon.runtime.text import TextEncoder
+    from clon.runtime.text_encoder import TextEncoder
 
     feats, mask = TextEncoder(tiny_sessions["sam3_text"], tiny_export.tokenizer).embed(PHRASES)
     return Sam3Proposer(tiny_sessions["sam3_vision"], tiny_sessions["sam3_decoder"], tiny_sessions["sam3_mask"],
@@ -143,7 +143,7 @@ def test_proposer_and_text_encoder_from_a_bundle(tmp_path, tiny_export):
     from clon.benchmarks.latency.synthetic import synthetic_object_arrays
     from clon.export.pack import cue_record, write_packed
     from clon.runtime.sessions import make_session
-    from clon.runtime.text import TextEncoder
+    from clon.runtime.text_encoder import TextEncoder
 
     feats, mask = TextEncoder(make_session(tiny_export.graphs["sam3_text"]), tiny_export.tokenizer).embed(PHRASES)
     arrays = synthetic_object_arrays(1, dim=8, n_patches=196, n_views=2, n_points=5)

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from clon.runtime import io as rio
-from clon.runtime.io import InputError
+from clon.runtime import inputs as rio
+from clon.runtime.inputs import InputError
 from clon.runtime.safe_decode import check_image_header, image_header
 
 

@@ -169,7 +169,7 @@ def test_npz_bomb_is_refused_from_its_npy_header(served, monkeypatch):
 
 
 def test_npz_member_uncompressed_size_is_capped_from_the_zip_directory():
-    from clon.runtime.io import InputError
+    from clon.runtime.inputs import InputError
     from clon.runtime.safe_decode import open_npz
 
     with pytest.raises(InputError, match="declares 30128 uncompressed bytes, exceeds the limit of 1000"):

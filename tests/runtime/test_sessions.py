@@ -88,7 +88,7 @@ def _bundle(tmp_path, graphs: dict, prompt_d=TEXT_D, descriptor_dim=DESC_D, crop
     from clon.artifacts.bundle import read_bundle
     from clon.artifacts.manifest import ObjectEntry, PromptEntry
     from clon.benchmarks.latency.synthetic import synthetic_object_arrays
-    from clon.benchmarks.toy import toy_dinov3_graph
+    from clon.export.toy_bundle import toy_dinov3_graph
     from clon.export.pack import cue_record, write_packed
 
     graphs = {"dinov3": toy_dinov3_graph(tmp_path / "dinov3.onnx", dim=descriptor_dim, size=crop), **graphs}

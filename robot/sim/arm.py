@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from clon.errors import ClonError
-from clon.robot.calibration import Calibration
-from clon.robot.mujoco_gl import import_mujoco
+from clon.robot.motor_calibration import Calibration
+from clon.robot.sim.mujoco_gl import import_mujoco
 from clon.robot.so101 import ARM_JOINTS, SO101_MOTORS
 
 

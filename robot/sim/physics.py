@@ -26,11 +26,11 @@ import time
 
 import numpy as np
 
-from clon.robot.calibration import Calibration
-from clon.robot.control_table import RESOLUTION
-from clon.robot.mujoco_gl import import_mujoco
-from clon.robot.sim_arm import so101_mjcf
-from clon.robot.sim_bus import DEFAULT_SPEED, SimBus
+from clon.robot.motor_calibration import Calibration
+from clon.robot.feetech.control_table import RESOLUTION
+from clon.robot.sim.mujoco_gl import import_mujoco
+from clon.robot.sim.arm import so101_mjcf
+from clon.robot.sim.bus import DEFAULT_SPEED, SimBus
 from clon.robot.so101 import ARM_JOINTS, SO101_MOTORS
 
 MAX_STEPS_PER_ADVANCE = 50  # physics steps per bus packet at most (keeps the serial replies timely)

@@ -1,4 +1,4 @@
-"""SAM 3 score threshold for random weights on the benchmark image (the rule: ``clon.runtime.calibration``)."""
+"""SAM 3 score threshold for random weights on the benchmark image (the rule: ``clon.runtime.threshold_calibration``)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from clon.runtime.calibration import calibrated_threshold
+from clon.runtime.threshold_calibration import calibrated_threshold
 
 
 def calibrate(proposer, rgb: np.ndarray, n_prompts: int, kept_per_prompt: float, chunk_size: int) -> dict:

@@ -22,8 +22,8 @@ import serial
 import scservo_sdk as scs
 
 from clon.errors import ClonError
-from clon.robot.calibration import Calibration, CalibrationRangeError
-from clon.robot.control_table import (
+from clon.robot.motor_calibration import Calibration, CalibrationRangeError
+from clon.robot.feetech.control_table import (
     BAUDRATES,
     CONTROL_TABLE,
     DEFAULT_BAUDRATE,

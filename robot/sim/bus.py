@@ -30,7 +30,7 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from clon.robot.control_table import (
+from clon.robot.feetech.control_table import (
     CONTROL_TABLE,
     DEFAULT_BAUDRATE,
     ERRBIT_OVERLOAD,
@@ -163,8 +163,8 @@ class SimBus:
     def calibrated_bus(self, calibration, **bus_options):
         """A ``FeetechBus`` connected to this simulator with ``calibration`` written to its motors, as
         ``clon robot calibrate --write-calibration`` leaves a real arm (the pre-flight check compares them)."""
-        from clon.robot.bus import FeetechBus
-        from clon.robot.calibration import write_to_bus
+        from clon.robot.feetech.bus import FeetechBus
+        from clon.robot.motor_calibration import write_to_bus
 
         bus = FeetechBus(self.port, calibration=calibration, **bus_options)
         bus.connect()

@@ -6,8 +6,8 @@ import time
 
 import pytest
 
-from clon.robot.bus import FeetechBus
-from clon.robot.calibration import (
+from clon.robot.feetech.bus import FeetechBus
+from clon.robot.motor_calibration import (
     CalibrationError,
     CalibrationMismatchError,
     check_against_bus,
@@ -17,7 +17,7 @@ from clon.robot.calibration import (
     run_calibration,
     write_to_bus,
 )
-from clon.robot.sim_bus import SimBus
+from clon.robot.sim.bus import SimBus
 
 # A file as LeRobot writes it for an SO-101 follower (values of a real-looking arm).
 LEROBOT_FILE = {

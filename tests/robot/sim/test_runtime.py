@@ -12,8 +12,8 @@ def test_the_runtime_names_the_duck_in_the_rendered_frame(tmp_path):
     import mujoco
 
     from clon.robot.pick import locate_target
-    from clon.robot.sim_mujoco_scene import MujocoTableScene
-    from clon.robot.sim_runtime import toy_sim_bundle
+    from clon.robot.sim.mujoco_scene import MujocoTableScene
+    from clon.robot.sim.runtime import toy_sim_bundle
     from clon.robot.run_pick import sim_detection_source
     from clon.robot.table_calibration import calibrate_table
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.robot.mujoco_gl import import_mujoco
+from clon.robot.sim.mujoco_gl import import_mujoco
 
 N_VIEWS = 8
 VIEW_SIZE = 160  # px, square template renders
@@ -39,7 +39,7 @@ def object_templates(object_name: str, n_views: int = N_VIEWS):
     mujoco = import_mujoco()
 
     from clon.artifacts.object_set import Templates
-    from clon.robot.sim_mujoco_scene import MujocoTableScene, open_renderer, render_rgb_depth_mask
+    from clon.robot.sim.mujoco_scene import MujocoTableScene, open_renderer, render_rgb_depth_mask
 
     scene = MujocoTableScene(object_name)
     model, data = scene.model, mujoco.MjData(scene.model)
@@ -85,7 +85,7 @@ def object_templates(object_name: str, n_views: int = N_VIEWS):
 
 def toy_sim_bundle(out_path, names=("duck", "block"), work_dir=None, n_views: int = N_VIEWS) -> Path:
     """A toy bundle (random-weight toy descriptor graph) of the named scene objects, ids 1, 2, ..."""
-    from clon.benchmarks.toy import toy_bundle
+    from clon.export.toy_bundle import toy_bundle
 
     made = [object_templates(n, n_views) for n in names]
     return toy_bundle(out_path, [m[0] for m in made], list(names), list(range(1, len(names) + 1)),

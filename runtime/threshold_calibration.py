@@ -2,7 +2,7 @@
 
 Random SAM 3 weights give query scores sigmoid(logit) * sigmoid(presence) that never pass the reference
 0.5, so nothing after the decoder would run. Calibrating the threshold on the first image to keep ~K
-queries per prompt (the rule of ``clon bench``, benchmarks/latency/calibration.py) makes mask decoding,
+queries per prompt (the rule of ``clon bench``, benchmarks/latency/threshold.py) makes mask decoding,
 NMS, crops, descriptors and scoring run; the detections still mean nothing and every output says so.
 """
 

@@ -83,7 +83,7 @@ def build_path(spec: dict, bundle):
                                 arrays["prompt_features"], arrays["prompt_mask"], bundle.manifest.sam3)
         return proposer, descriptor, (sam3, dino)
     texts = [p.text for p in bundle.manifest.prompts]
-    from clon.runtime.text import TOKENIZER_MEMBER, load_tokenizer
+    from clon.runtime.text_encoder import TOKENIZER_MEMBER, load_tokenizer
 
     tokenizer = load_tokenizer(bundle.member_bytes(TOKENIZER_MEMBER))
     proposer = ReferenceSam3Proposer(sam3.model, tokenizer, texts, _sam3_preprocess(bundle), spec.get("reference_prompts"))

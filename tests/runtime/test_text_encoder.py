@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clon.runtime.text import TEXT_LEN, TextEncoder, TextInputError, load_tokenizer
+from clon.runtime.text_encoder import TEXT_LEN, TextEncoder, TextInputError, load_tokenizer
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +77,7 @@ def _renumber(d, token="Q", token_id=400):
 
 def test_embedding_table_rows_are_read_from_the_text_graph(tiny_export, tiny_models, tmp_path):
     from clon.export.quantize import convert_graph
-    from clon.runtime.text import embedding_table_rows
+    from clon.runtime.text_encoder import embedding_table_rows
 
     rows = embedding_table_rows(tiny_export.graphs["sam3_text"])
     assert rows == tiny_models[0].model.config.text_config.vocab_size  # the torch model's table, read from the ONNX file
@@ -87,7 +87,7 @@ def test_embedding_table_rows_are_read_from_the_text_graph(tiny_export, tiny_mod
 
 
 def test_tokenizer_ids_past_the_embedding_table_are_refused_before_the_graph_runs(tiny_export, tiny_sessions, tmp_path):
-    from clon.runtime.text import embedding_table_rows
+    from clon.runtime.text_encoder import embedding_table_rows
 
     rows = embedding_table_rows(tiny_export.graphs["sam3_text"])
     session = tiny_sessions["sam3_text"]
@@ -104,7 +104,7 @@ def test_tokenizer_ids_past_the_embedding_table_are_refused_before_the_graph_run
 
 def test_a_post_processor_id_past_the_table_is_refused_when_tokenizing(tiny_export, tiny_sessions, tmp_path):
     """Template special-token ids are not in the vocabulary: they are caught on the encoded ids."""
-    from clon.runtime.text import embedding_table_rows
+    from clon.runtime.text_encoder import embedding_table_rows
 
     rows = embedding_table_rows(tiny_export.graphs["sam3_text"])
 
@@ -157,7 +157,7 @@ def test_stderr_written_during_a_good_tokenizer_call_still_arrives(capfd):
     """stderr is held only to drop a panic report: a call that succeeds passes its output on."""
     import os
 
-    from clon.runtime.text import _tokenizer_call
+    from clon.runtime.text_encoder import _tokenizer_call
 
     def noisy():
         os.write(2, b"kept\n")

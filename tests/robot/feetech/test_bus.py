@@ -2,7 +2,7 @@
 
 import pytest
 
-from clon.robot.bus import (
+from clon.robot.feetech.bus import (
     BaudrateError,
     ChecksumError,
     FeetechBus,
@@ -11,15 +11,15 @@ from clon.robot.bus import (
     PortBusyError,
     PortNotFoundError,
 )
-from clon.robot.calibration import default_calibration
+from clon.robot.motor_calibration import default_calibration
 from clon.robot.cli import register  # noqa: F401  (the CLI module imports without heavy deps)
-from clon.robot.control_table import (
+from clon.robot.feetech.control_table import (
     CONTROL_TABLE,
     MODEL_STS3215,
     decode_sign_magnitude,
     encode_sign_magnitude,
 )
-from clon.robot.sim_bus import SimBus, checksum, status_packet
+from clon.robot.sim.bus import SimBus, checksum, status_packet
 from clon.robot.so101 import LEROBOT_BUS_CONFIG, LEROBOT_GRIPPER_CONFIG, MOTOR_NAMES
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from clon.errors import ClonError
 from clon.fileio import DuplicateKeyError, loads_json_strict, write_json_atomic
-from clon.robot.control_table import MAX_TICK
+from clon.robot.feetech.control_table import MAX_TICK
 from clon.robot.kinematics import GRIPPER_LIMITS_DEG, SO101_JOINTS
 from clon.robot.so101 import MOTOR_NAMES, SO101_MOTORS
 

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from clon.errors import ClonError
-from clon.robot.calibration import Calibration
+from clon.robot.motor_calibration import Calibration
 from clon.robot.pick import DetectionSource, PickConfig
 
 MIN_LIFT_M = 0.03  # success: the object rose at least this much ...
@@ -73,7 +73,7 @@ FAILURE_CAUSES = ("no detection", "IK out of reach", "grasp not feasible", "over
 
 
 def _classify(exc: BaseException) -> str:
-    from clon.robot.bus import BusError, MotorOverloadError
+    from clon.robot.feetech.bus import BusError, MotorOverloadError
     from clon.robot.grasp import DepthError, GraspMaskError
     from clon.robot.kinematics import UnreachableError
     from clon.robot.pick import MotionError, NoDetectionError
@@ -97,8 +97,8 @@ def run_sim_pick(object_name: str, target_xy, place_xy, cal: Calibration, cfg: P
     --grasp-yaw / --yaw / --grasp-height); ``link_loss`` drops status packets; ``dry_run`` only plans."""
     from clon.robot.pick import (choose_grasp, execute, format_trajectory, goals_for, interpolate, joints_from_bus,
                                  locate_target, plan_pick, validate_config)
-    from clon.robot.sim_mujoco_scene import REST_POSE_DEG, MujocoTableScene
-    from clon.robot.sim_physics import PhysicsSimBus
+    from clon.robot.sim.mujoco_scene import REST_POSE_DEG, MujocoTableScene
+    from clon.robot.sim.physics import PhysicsSimBus
     from clon.robot.table_calibration import calibrate_table
 
     scene = MujocoTableScene(object_name)

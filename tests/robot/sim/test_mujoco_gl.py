@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from clon.robot.mujoco_gl import headless_gl_default
+from clon.robot.sim.mujoco_gl import headless_gl_default
 
 
 @pytest.fixture

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from clon.errors import ClonError
-from clon.robot.mujoco_gl import import_mujoco
-from clon.robot.sim_arm import so101_mjcf
-from clon.robot.sim_scene import SIM_BASE
+from clon.robot.sim.mujoco_gl import import_mujoco
+from clon.robot.sim.arm import so101_mjcf
+from clon.robot.sim.scene import SIM_BASE
 from clon.robot.table_calibration import DEFAULT_LAYOUT, BaseToTable, MarkerLayout
 
 CAMERA_NAME = "overhead"
