@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from clon import decode_check
+from clon.decode_check import IMAGE_EXTS
 from clon.errors import ClonError
 
 IGNORE_VISIB_FRACT = 0.1  # BOP: GT with a visible fraction below this is ignored in AP
@@ -39,7 +40,6 @@ IGNORE_VISIB_FRACT = 0.1  # BOP: GT with a visible fraction below this is ignore
 # holds, so only a corrupt or hostile file reaches it
 MAX_INST_COUNT = 1000
 IMAGE_DIRS = ("rgb", "gray")
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 DEPTH_EXTS = (".png", ".tif")
 
 
@@ -351,7 +351,7 @@ class BopDataset:
                 p = d / sub / f"{im_id:06d}{ext}"
                 if p.is_file():
                     return p
-        raise BopFormatError(f"{d}: no image for image {im_id} (looked for rgb|gray/{im_id:06d}.png|jpg|tif)")
+        raise BopFormatError(f"{d}: no image for image {im_id} (looked for rgb|gray/{im_id:06d}.{'|'.join(e[1:] for e in IMAGE_EXTS)})")
 
     def depth_path(self, scene_id: int, im_id: int) -> Path:
         d = self.scene_dir(scene_id)

@@ -19,6 +19,7 @@ from clon.errors import ClonError, funnel_errors
 from clon.fileio import loads_json_strict
 
 GENERIC_OBJECT_ID = -1  # prompts of T_gen belong to no object
+GENERIC_PROMPTS = ("object", "small object")  # T_gen: the object-agnostic prompts (paper Sec. 3.2)
 BUNDLE_SCHEMA = 3  # 3: the descriptor backbone block; 2: graph signatures, content-addressed cache (older: re-export)
 MANIFEST = "manifest.json"
 ARRAYS = "arrays.safetensors"
@@ -54,6 +55,16 @@ SAM3_RUNTIME_GRAPHS = ("sam3_vision", "sam3_decoder", "sam3_mask")  # sam3_text 
 # one folder level, portable characters, no leading dot, so a name can never point outside a folder.
 _MODEL_MEMBER = re.compile(r"^models/[A-Za-z0-9_][A-Za-z0-9_.\-]{0,127}$")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+CUE_WEIGHTS_RULE = "non-negative weights with a positive sum"
+
+
+def cue_weights_valid(weights) -> bool:
+    """The rule every (w_sem, w_app, w_geo) obeys, in the manifest and on the command line: three finite
+    non-negative numbers that do not sum to 0 (the fused score divides by their sum)."""
+    w = tuple(weights)
+    return len(w) == 3 and all(v >= 0 and math.isfinite(v) for v in w) and sum(w) > 0
 
 
 class BundleError(ClonError):
@@ -434,8 +445,8 @@ def _parse_cues(f: _Fields, m: dict) -> CueRecord:
     c = f.get(m, "cues", "cues", kind=dict)
     vals = {k: f.number(c, k, f"cues.{k}", 0.0, 1e6) for k in ("s_dis", "e_app", "g_dis", "lambda_sem", "tau_app")}
     w = {k: f.number(c, k, f"cues.{k}", 0.0, 1.0) for k in ("w_sem", "w_app", "w_geo")}
-    if sum(w.values()) <= 0:
-        raise f.fail("cues.w_sem/w_app/w_geo", "non-negative weights with a positive sum", tuple(w.values()))
+    if not cue_weights_valid(w.values()):
+        raise f.fail("cues.w_sem/w_app/w_geo", CUE_WEIGHTS_RULE, tuple(w.values()))
     return CueRecord(**vals, **w)
 
 

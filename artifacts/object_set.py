@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clon import decode_check
+from clon.artifacts.manifest import GENERIC_PROMPTS
 from clon.display import printable
 from clon.errors import ClonError, exception_reason, funnel_errors
 from clon.fileio import loads_json_strict, write_text_atomic
@@ -57,7 +59,6 @@ N_TEMPLATES = 42
 N_MEMORY_VIEWS = 10
 MAX_PHRASES = 4
 MAX_PHRASE_WORDS = 4
-GENERIC_PROMPTS = ("object", "small object")
 
 
 @dataclass
@@ -113,7 +114,7 @@ class ObjectSetMemory:
     """M_C before export: everything onboarding derives from the CAD models alone.
 
     ``s_dis`` needs DINOv3 class tokens and is computed by the exporter, which then fixes
-    (w_sem, w_app, w_geo) with ``clon.runtime.cues.cue_weights``.
+    (w_sem, w_app, w_geo) with ``clon.artifacts.cue_weights.cue_weights``.
     """
 
     objects: list[OnboardedObject]
@@ -228,8 +229,6 @@ def write_templates(obj_dir: Path, t: Templates) -> float:
 def _read_png(path: Path, shape: tuple, dtype) -> np.ndarray:
     """One template PNG, its size and channels checked from the header before it is decoded."""
     import cv2
-
-    from clon import decode_check
 
     ch = shape[2] if len(shape) == 3 else 1
     try:

@@ -8,6 +8,8 @@ heavy import happens inside a handler.
 from __future__ import annotations
 
 from clon import cli_args
+from clon.benchmarks.eval import cli as eval_cli
+from clon.benchmarks.latency import cli as latency_cli
 from clon.benchmarks.synth_config import SynthConfig
 
 MAX_SIDE = 8192  # px; the runtime refuses images above 50 MP (runtime/config.py MAX_IMAGE_PIXELS)
@@ -16,9 +18,6 @@ MAX_COUNT = 10_000  # scenes, views, instances, distractors
 
 def register(sub) -> None:
     """Add this stage's subcommands to the top-level parser."""
-    from clon.benchmarks.eval import cli as eval_cli
-    from clon.benchmarks.latency import cli as latency_cli
-
     _register_synth(sub)
     eval_cli.register(sub)  # eval, ablate
     latency_cli.register(sub)  # bench, micro

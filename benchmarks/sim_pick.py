@@ -4,7 +4,7 @@
 
 Each scene stands the object at a random table point and yaw (uniform over ``TARGET_BOX`` and +-90 deg, at
 least ``MIN_PLACE_GAP_M`` from the place point so it does not already stand there), then runs
-``robot.sim_pick.run_sim_pick`` with the pick's default motion settings (those of `clon robot pick`):
+``robot.sim.pick.run_sim_pick`` with the pick's default motion settings (those of `clon robot pick`):
 rendered frame -> ArUco table calibration -> detection -> grasp from mask and depth -> IK -> FeetechBus ->
 PhysicsSimBus. Detection is MuJoCo's ground-truth mask unless --bundle is given, and the report says which.
 Writes ``<object>_seed<seed>.json`` (every scene) and ``<object>_seed<seed>.md`` (the summary).
@@ -15,7 +15,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import platform
 import sys
+import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -113,8 +115,6 @@ def main(argv: list[str] | None = None) -> int:
     if not all(np.isfinite(args.area or [0.0])) or box[0][0] > box[0][1] or box[1][0] > box[1][1]:
         p.error(f"--area {args.area}: expected finite X0 <= X1 and Y0 <= Y1 (table m)")
 
-    import platform
-
     from clon.robot.motor_calibration import default_calibration
     from clon.robot.pick import PickConfig
     from clon.robot.sim.pick import ORACLE_LABEL, run_sim_pick, summary_line
@@ -123,8 +123,6 @@ def main(argv: list[str] | None = None) -> int:
     frame: dict = {}
     bundle = args.bundle
     if args.toy_runtime:
-        import tempfile
-
         from clon.robot.sim.runtime import toy_sim_bundle
 
         work = Path(tempfile.mkdtemp(prefix="clon-sim-toy-"))

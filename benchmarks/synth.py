@@ -18,12 +18,15 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from clon.artifacts import bop_dataset
 from clon.benchmarks.synth_config import SynthConfig
 from clon.errors import ClonError
 from clon.fileio import write_bytes_atomic, write_json_atomic
+from clon.onboarding.render import SceneRenderer
 
 DEPTH_SCALE = 0.1  # uint16 depth in 0.1 mm: up to 6.5 m
 DEFAULT_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])  # LINEMOD 640x480
@@ -223,8 +226,6 @@ def sample_camera(rng: np.random.Generator, target: np.ndarray, extent_mm: float
 
 def background_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """A random procedural texture (checker, stripes or blotches) with muted colours: uint8 [size,size,3]."""
-    import cv2
-
     base = rng.integers(40, 200, 3)
     alt = np.clip(base + rng.integers(-60, 60, 3), 0, 255)
     yy, xx = np.mgrid[0:size, 0:size]
@@ -296,8 +297,6 @@ def touches_border(mask: np.ndarray) -> bool:
 
 
 def _png(img: np.ndarray) -> bytes:
-    import cv2
-
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise SynthError("PNG encoding failed")
@@ -328,122 +327,176 @@ def _close_renderers(renderers) -> None:
                 raise
 
 
-def synthesize(models_dir: str | Path, out_dir: str | Path, cfg: SynthConfig, progress: bool = True) -> Path:
-    """Render ``cfg.scenes`` x ``cfg.images_per_scene`` images of ``models_dir``'s objects into ``out_dir``."""
-    from tqdm import tqdm
+@dataclass
+class _Scene:
+    """One dropped pile: the GT objects first, then the distractors (their order is the instance ids'),
+    with the scenery (plane, bin) they lie on and where the cameras look."""
+    picks: list[ModelEntry]
+    meshes: list  # picks' meshes, then the distractors
+    model_to_world: list[np.ndarray]
+    scenery: list
+    target: np.ndarray
+    extent: float
 
-    from clon.onboarding.render import SceneRenderer
+    @property
+    def n_distractors(self) -> int:
+        return len(self.meshes) - len(self.picks)
 
-    models = load_models(models_dir)
-    out_dir = Path(out_dir)
+
+class _Renderers:
+    """The image renderer and, created on first need, the 3x canvas that measures the full silhouette of a
+    truncated object (BOP ``calc_gt_info``)."""
+
+    def __init__(self, width: int, height: int, K: np.ndarray):
+        self.width, self.height = width, height
+        self.K_big = K.copy()
+        self.K_big[0, 2] += width
+        self.K_big[1, 2] += height
+        self.image = SceneRenderer(width, height, K)
+        self._big = None
+
+    def big(self):
+        if self._big is None:
+            self._big = SceneRenderer(3 * self.width, 3 * self.height, self.K_big,
+                                             znear=self.image.znear, zfar=self.image.zfar)
+        self._big.znear, self._big.zfar = self.image.znear, self.image.zfar
+        return self._big
+
+    def close(self) -> None:
+        _close_renderers([r for r in (self._big, self.image) if r is not None])
+
+
+def _check_config(cfg: SynthConfig) -> None:
     if cfg.scenes < 1 or cfg.images_per_scene < 1:
         raise SynthError(f"--scenes and --images-per-scene must be >= 1, got {cfg.scenes} and {cfg.images_per_scene}")
     lo, hi = cfg.objects_per_scene
     if not 1 <= lo <= hi:
         raise SynthError(f"objects per scene: expected 1 <= min <= max, got {cfg.objects_per_scene}")
-    W, H = cfg.width, cfg.height
-    K = scale_K(DEFAULT_K, W, H)
-    K_big = K.copy()
-    K_big[0, 2] += W
-    K_big[1, 2] += H
-    ren = SceneRenderer(W, H, K)
-    ren_big = None  # 3x canvas for truncated silhouettes, created on first need
-    diam = float(np.median([m.info["diameter"] for m in models]))
 
-    # dataset-level files first (the scenes below only add folders)
+
+def write_dataset_files(out_dir: Path, models: list[ModelEntry], K: np.ndarray, width: int, height: int) -> None:
+    """The dataset-level files (``models/``, ``camera.json``), written before any scene folder."""
     mdir = out_dir / "models"
     mdir.mkdir(parents=True, exist_ok=True)
     for m in models:
         shutil.copyfile(m.path, mdir / m.path.name)
     write_json_atomic(mdir / "models_info.json", {str(m.obj_id): m.info for m in models})
     write_json_atomic(out_dir / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
-                                                     "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": H, "width": W})
+                                                "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": height, "width": width})
+
+
+def drop_scene(rng: np.random.Generator, models: list[ModelEntry], diam: float, cfg: SynthConfig) -> _Scene:
+    """Draw the scene's objects (with repeats) and distractors and drop them onto a textured plane."""
+    lo, hi = cfg.objects_per_scene
+    n = int(rng.integers(lo, hi + 1))
+    picks = [models[i] for i in rng.integers(0, len(models), n)]
+    distractors = [_distractor_mesh(rng, diam) for _ in range(cfg.distractors)]
+    meshes = [p.mesh for p in picks] + distractors
+    spread = diam * max(1.0, 0.6 * np.sqrt(len(meshes)))
+    m2w = drop_poses(meshes, rng, spread, cfg.bin)
+    centres = np.array([T[:3, 3] for T in m2w])
+    extent = float(np.ptp(centres[:, :2], axis=0).max()) + diam
+    plane = textured_plane(rng, half_mm=20 * extent)
+    scenery = [plane] + (bin_meshes(spread, rng) if cfg.bin else [])
+    return _Scene(picks, meshes, m2w, scenery, centres.mean(axis=0), extent)
+
+
+def _gt_instance(renderers: _Renderers, res, full: np.ndarray, visib: np.ndarray, obj_id: int, pose: np.ndarray,
+                 posed_one) -> bop_dataset.GtInstance:
+    """One GT record; a silhouette that touches the border is measured again on the 3x canvas."""
+    px_all, offset, full_for_box = int(full.sum()), (0, 0), full
+    if touches_border(full):
+        ren = renderers.image
+        full_for_box = renderers.big().silhouette_depths([posed_one], ren.znear, ren.zfar)[0] > 0
+        px_all, offset = int(full_for_box.sum()), (renderers.width, renderers.height)
+    px_vis = int(visib.sum())
+    vf = px_vis / px_all if px_all > 0 else 0.0
+    return bop_dataset.GtInstance(
+        obj_id=obj_id, R=pose[:3, :3], t_mm=pose[:3, 3],
+        bbox_obj=bop_bbox(full_for_box, offset) if px_vis > 0 else [-1, -1, -1, -1],
+        bbox_visib=bop_bbox(visib), px_count_all=px_all,
+        px_count_valid=int((res.depth_mm[full] > 0).sum()), px_count_visib=px_vis,
+        visib_fract=float(vf),
+    )
+
+
+def render_image(renderers: _Renderers, scene: _Scene, rng: np.random.Generator, K: np.ndarray, cfg: SynthConfig,
+                 im_id: int) -> tuple[dict[str, bytes], list, dict[int, int], np.ndarray]:
+    """(files by path in the scene folder, GT instances, visible instances per obj_id, world->camera) of one view."""
+    ren = renderers.image
+    w2c = sample_camera(rng, scene.target, scene.extent, K, cfg)
+    ambient = float(rng.uniform(0.2, 0.6))
+    light = float(rng.uniform(1.5, 4.5))
+    posed = [(mesh, w2c @ T) for mesh, T in zip(scene.meshes, scene.model_to_world)]
+    posed_bg = [(mesh, w2c) for mesh in scene.scenery]
+    # clip planes from the objects (the plane is huge): generous far plane for the ground
+    ren.znear = 10.0
+    ren.zfar = float(np.linalg.norm(w2c[:3, 3] - 0) + 60 * scene.extent)
+    res = ren.render(posed + posed_bg, ambient=ambient, light_intensity=light)
+    n_picks = len(scene.picks)
+    sil = (ren.silhouette_depths(posed[:n_picks], ren.znear, ren.zfar) > 0 if scene.picks
+           else np.zeros((0, renderers.height, renderers.width), bool))
+    depth_u16 = np.clip(np.round(res.depth_mm / DEPTH_SCALE), 0, 65535).astype(np.uint16)
+    files = {f"rgb/{im_id:06d}.png": _png(res.rgb[:, :, ::-1]), f"depth/{im_id:06d}.png": _png(depth_u16)}
+    im_gts, counts = [], {}
+    for gi, (pick, (_, pose)) in enumerate(zip(scene.picks, posed)):
+        visib = res.instance == gi
+        g = _gt_instance(renderers, res, sil[gi], visib, pick.obj_id, pose, posed[gi])
+        im_gts.append(g)
+        files[f"mask/{im_id:06d}_{gi:06d}.png"] = _png(sil[gi].astype(np.uint8) * 255)
+        files[f"mask_visib/{im_id:06d}_{gi:06d}.png"] = _png(visib.astype(np.uint8) * 255)
+        if g.visib_fract >= bop_dataset.IGNORE_VISIB_FRACT:
+            counts[pick.obj_id] = counts.get(pick.obj_id, 0) + 1
+    for di in range(scene.n_distractors):
+        dm = res.instance == n_picks + di
+        files[f"mask_distractor/{im_id:06d}_{di:06d}.png"] = _png(dm.astype(np.uint8) * 255)
+    return files, im_gts, counts, w2c
+
+
+def write_scene_files(sdir: Path, cams: dict, gts: dict) -> None:
+    gt_json, info_json = bop_dataset.dump_scene_gt(gts)
+    write_json_atomic(sdir / "scene_camera.json", bop_dataset.dump_scene_camera(cams))
+    write_json_atomic(sdir / "scene_gt.json", gt_json)
+    write_json_atomic(sdir / "scene_gt_info.json", info_json)
+
+
+def synthesize(models_dir: str | Path, out_dir: str | Path, cfg: SynthConfig, progress: bool = True) -> Path:
+    """Render ``cfg.scenes`` x ``cfg.images_per_scene`` images of ``models_dir``'s objects into ``out_dir``."""
+    models = load_models(models_dir)
+    out_dir = Path(out_dir)
+    _check_config(cfg)
+    K = scale_K(DEFAULT_K, cfg.width, cfg.height)
+    renderers = _Renderers(cfg.width, cfg.height, K)
+    diam = float(np.median([m.info["diameter"] for m in models]))
+    write_dataset_files(out_dir, models, K, cfg.width, cfg.height)  # the scenes below only add folders
     targets19, targets24 = [], []
     bar = tqdm(total=cfg.scenes * cfg.images_per_scene, desc="synth", unit="img", disable=not progress)
     try:
         for scene_id in range(1, cfg.scenes + 1):
             rng = np.random.default_rng([cfg.seed, scene_id])
-            n = int(rng.integers(lo, hi + 1))
-            picks = [models[i] for i in rng.integers(0, len(models), n)]
-            distractors = [_distractor_mesh(rng, diam) for _ in range(cfg.distractors)]
-            all_meshes = [p.mesh for p in picks] + distractors
-            spread = diam * max(1.0, 0.6 * np.sqrt(len(all_meshes)))
-            m2w = drop_poses(all_meshes, rng, spread, cfg.bin)
-            centres = np.array([T[:3, 3] for T in m2w])
-            target = centres.mean(axis=0)
-            extent = float(np.ptp(centres[:, :2], axis=0).max()) + diam
-            plane = textured_plane(rng, half_mm=20 * extent)
-            scenery = [plane] + (bin_meshes(spread, rng) if cfg.bin else [])
-
+            scene = drop_scene(rng, models, diam, cfg)
             sdir = out_dir / "test" / f"{scene_id:06d}"
             cams, gts = {}, {}
             for im_id in range(cfg.images_per_scene):
-                w2c = sample_camera(rng, target, extent, K, cfg)
-                ambient = float(rng.uniform(0.2, 0.6))
-                light = float(rng.uniform(1.5, 4.5))
-                posed = [(mesh, w2c @ T) for mesh, T in zip(all_meshes, m2w)]
-                posed_bg = [(mesh, w2c) for mesh in scenery]
-                # clip planes from the objects (the plane is huge): generous far plane for the ground
-                ren.znear = 10.0
-                ren.zfar = float(np.linalg.norm(w2c[:3, 3] - 0) + 60 * extent)
-                res = ren.render(posed + posed_bg, ambient=ambient, light_intensity=light)
-                sil = ren.silhouette_depths(posed[: len(picks)], ren.znear, ren.zfar) > 0 if picks else np.zeros((0, H, W), bool)
-                depth_u16 = np.clip(np.round(res.depth_mm / DEPTH_SCALE), 0, 65535).astype(np.uint16)
-                files = {f"rgb/{im_id:06d}.png": _png(res.rgb[:, :, ::-1]), f"depth/{im_id:06d}.png": _png(depth_u16)}
-                im_gts = []
-                counts: dict[int, int] = {}
-                for gi, (pick, (_, pose)) in enumerate(zip(picks, posed)):
-                    full = sil[gi]
-                    visib = res.instance == gi
-                    px_all = int(full.sum())
-                    offset = (0, 0)
-                    full_for_box = full
-                    if touches_border(full):
-                        if ren_big is None:
-                            ren_big = SceneRenderer(3 * W, 3 * H, K_big, znear=ren.znear, zfar=ren.zfar)
-                        ren_big.znear, ren_big.zfar = ren.znear, ren.zfar
-                        full_for_box = ren_big.silhouette_depths([posed[gi]], ren.znear, ren.zfar)[0] > 0
-                        px_all = int(full_for_box.sum())
-                        offset = (W, H)
-                    px_vis = int(visib.sum())
-                    vf = px_vis / px_all if px_all > 0 else 0.0
-                    g = bop_dataset.GtInstance(
-                        obj_id=pick.obj_id, R=pose[:3, :3], t_mm=pose[:3, 3],
-                        bbox_obj=bop_bbox(full_for_box, offset) if px_vis > 0 else [-1, -1, -1, -1],
-                        bbox_visib=bop_bbox(visib), px_count_all=px_all,
-                        px_count_valid=int((res.depth_mm[full] > 0).sum()), px_count_visib=px_vis,
-                        visib_fract=float(vf),
-                    )
-                    im_gts.append(g)
-                    files[f"mask/{im_id:06d}_{gi:06d}.png"] = _png(full.astype(np.uint8) * 255)
-                    files[f"mask_visib/{im_id:06d}_{gi:06d}.png"] = _png(visib.astype(np.uint8) * 255)
-                    if vf >= bop_dataset.IGNORE_VISIB_FRACT:
-                        counts[pick.obj_id] = counts.get(pick.obj_id, 0) + 1
-                for di in range(len(distractors)):
-                    dm = res.instance == len(picks) + di
-                    files[f"mask_distractor/{im_id:06d}_{di:06d}.png"] = _png(dm.astype(np.uint8) * 255)
+                files, gts[im_id], counts, w2c = render_image(renderers, scene, rng, K, cfg, im_id)
                 for rel, data in files.items():
                     write_bytes_atomic(sdir / rel, data)
                 cams[im_id] = bop_dataset.CameraInfo(K=K, depth_scale=DEPTH_SCALE, R_w2c=w2c[:3, :3], t_w2c_mm=w2c[:3, 3])
-                gts[im_id] = im_gts
                 targets19 += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": scene_id} for o, c in sorted(counts.items())]
                 targets24.append({"im_id": im_id, "scene_id": scene_id})
                 bar.update(1)
-            gt_json, info_json = bop_dataset.dump_scene_gt(gts)
-            write_json_atomic(sdir / "scene_camera.json", bop_dataset.dump_scene_camera(cams))
-            write_json_atomic(sdir / "scene_gt.json", gt_json)
-            write_json_atomic(sdir / "scene_gt_info.json", info_json)
+            write_scene_files(sdir, cams, gts)
     finally:
         bar.close()
-        _close_renderers([r for r in (ren_big, ren) if r is not None])
+        renderers.close()
     write_json_atomic(out_dir / "test_targets_bop19.json", targets19)
     write_json_atomic(out_dir / "test_targets_bop24.json", targets24)
     return out_dir
 
 
-def load_distractor_masks(ds: bop_dataset.BopDataset, scene_id: int, im_id: int) -> list[np.ndarray]:
+def load_distractor_masks(dataset: bop_dataset.BopDataset, scene_id: int, im_id: int) -> list[np.ndarray]:
     """The non-GT distractor masks ``clon synth`` stores beside the BOP files (empty list if none)."""
-    d = ds.scene_dir(scene_id) / "mask_distractor"
+    d = dataset.scene_dir(scene_id) / "mask_distractor"
     paths = sorted(d.glob(f"{im_id:06d}_*.png")) if d.is_dir() else []
-    return [bop_dataset.read_mask(p, ds.image_hw(scene_id, im_id)) for p in paths]
+    return [bop_dataset.read_mask(p, dataset.image_hw(scene_id, im_id)) for p in paths]
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import select
 import sys
 
 from clon import __version__
@@ -69,8 +70,6 @@ def _silence_stdout() -> None:
 
 def _stdout_is_broken() -> bool:
     """True when stdout's reader has gone (poll reports an error on the write end of the pipe)."""
-    import select
-
     try:
         fd = sys.stdout.fileno()
         poller = select.poll()

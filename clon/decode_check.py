@@ -23,8 +23,10 @@ from pathlib import Path
 from clon.errors import ClonError
 
 MAX_IMAGE_PIXELS = 50_000_000  # ~ 8k x 6k; far beyond any model input (SAM 3: 1008^2), refuse rather than thrash
-MAX_CHANNELS = 4  # gray, gray+alpha, RGB, RGBA: all the runtime converts (see runtime.io)
+MAX_CHANNELS = 4  # gray, gray+alpha, RGB, RGBA: all the runtime converts (see runtime.inputs)
 MAX_BITS = 16  # per sample of a colour image; float depth TIFFs have 32
+# file names of the formats parsed below: what every image reader (a folder of images, a BOP scene) looks for
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 NPY_NUMERIC_KINDS = "fiu"  # float, signed, unsigned: what a depth map can be (no bool, complex, str, object)
 
 

@@ -249,12 +249,12 @@ def _stage(title: str, argv: list[str]) -> None:
 def oracle_overlays(bundle: Path, scenes: Path, viz: Path, label: str = ORACLE_DESCRIPTORS["colour"]) -> int:
     """Overlays of the oracle-proposal detector on every rendered image; returns the detection count."""
     from clon.artifacts.bop_dataset import BopDataset
-    from clon.benchmarks.eval.oracle import OracleProposals
+    from clon.benchmarks.eval.oracle import BopGtProposals
     from clon.runtime.batch import image_inputs, split_images
     from clon.runtime.detector import Detector
     from clon.runtime.viz import write_overlay
 
-    src = OracleProposals()
+    src = BopGtProposals()
     det = Detector.from_bundle(bundle, proposal_source=src)
     ds = BopDataset(scenes, "test")
     n = 0

@@ -4,6 +4,8 @@ The CLI prints ``clon: error: <message>`` for these and exits 2; anything else i
 traceback. Messages name the file/field/object and what was expected versus what was found.
 """
 
+from clon.display import printable
+
 
 class ClonError(Exception):
     """An error caused by the user's input or environment, reported without a traceback."""
@@ -16,8 +18,6 @@ _NOT_INPUT_ERRORS = (KeyboardInterrupt, SystemExit, GeneratorExit)
 def exception_reason(exc: BaseException, limit: int = 200) -> str:
     """One printable line saying why ``exc`` happened: its message (a ValueError's message says it all),
     else ``Type: message``. Library messages can quote the bad input, so control characters are escaped."""
-    from clon.display import printable
-
     try:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     except Exception:  # a broken __str__ of a foreign exception type

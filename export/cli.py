@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 from clon import cli_args
-from clon.runtime.config import COMPUTE_CHOICES, ENGINES
+from clon.fileio import check_output_file
+from clon.runtime.config import COMPUTE_CHOICES, ENGINES, SAM3_SCORE_THRESHOLD
 
 MAX_ATTN_CHUNK = 1 << 16  # query rows; SAM 3's DETR encoder attends over 72 x 72 = 5184 tokens
 
@@ -61,7 +64,8 @@ def register(sub) -> None:
     c.add_argument("--engine", default="openvino", choices=ENGINES, help="engine to check (default openvino)")
     c.add_argument("--compute", default="auto", choices=COMPUTE_CHOICES, help="openvino precision (default auto)")
     c.add_argument("--threads", type=cli_args.threads(), default=None, help="threads per session (default: all cores)")
-    c.add_argument("--score-threshold", type=cli_args.probability, default=0.5, help="threshold of the kept-queries check (default 0.5)")
+    c.add_argument("--score-threshold", type=cli_args.probability, default=SAM3_SCORE_THRESHOLD,
+                   help=f"threshold of the kept-queries check (default {SAM3_SCORE_THRESHOLD:g})")
     c.add_argument("--json", action="store_true", help="print the report as JSON")
     c.set_defaults(func=_check_engine)
 
@@ -69,8 +73,6 @@ def register(sub) -> None:
 def check_object_set_input(path) -> None:
     """The export input must be an onboarded object set folder: a mesh file, a BOP models folder or a
     missing path is refused with the `clon onboard` command that makes one (``ObjectSetError``)."""
-    from pathlib import Path
-
     from clon.artifacts.object_set import MANIFEST, ObjectSetError
     from clon.onboarding.meshes import MESH_SUFFIXES
 
@@ -89,8 +91,6 @@ def check_object_set_input(path) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from clon.fileio import check_output_file
-
     check_object_set_input(args.object_set)  # before anything slow: the most common first-day mistake
     check_output_file(args.out, "--out")  # refuse now, not after minutes of export and parity checks
     from clon.export.pipeline import ExportOptions, export_bundle
@@ -115,8 +115,6 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _check_engine(args: argparse.Namespace) -> int:
-    import json
-
     from clon.artifacts.bundle import read_bundle
     from clon.runtime.engine_check import check_engine, report_lines
     from clon.runtime.sessions import SessionOptions
@@ -128,8 +126,6 @@ def _check_engine(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    import json
-
     from clon.artifacts.bundle import read_bundle, summary
 
     bundle = read_bundle(args.bundle)

@@ -8,8 +8,11 @@ scaled normals: the stock 0.02 init gives activations ~1e-2 and makes parity num
 
 from __future__ import annotations
 
+import functools
+import gc
 import json
 import math
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -373,10 +376,6 @@ def free_model(holder, attr: str = "model") -> None:
     submodule alive, and through its weights the whole checkpoint file, which ``from_pretrained`` maps as
     one piece (3.0 GB of SAM 3 still resident after the model was dropped, measured). The caches of every
     class in the model's modeling modules are cleared too."""
-    import functools
-    import gc
-    import sys
-
     model = getattr(holder, attr)
     names = {type(m).__module__ for m in model.modules()} if model is not None else set()
     setattr(holder, attr, None)

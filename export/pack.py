@@ -11,6 +11,7 @@ import datetime as _dt
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from clon import __version__
 from clon.artifacts.bundle import write_bundle
@@ -20,8 +21,11 @@ from clon.artifacts.manifest import (
 )
 from clon.artifacts.object_set import ObjectSetMemory, load_object_set
 from clon.errors import ClonError
-from clon.runtime import cues
+from clon.artifacts import cue_weights as cues
+from clon.export.quantize import precision_gate
+from clon.runtime.descriptors import DescriptorExtractor
 from clon.runtime.sessions import SessionOptions, make_session
+from clon.runtime.text_encoder import TextEncoder, embedding_table_rows
 
 MODEL_POINTS = 2048  # model points per object kept for S_geo (projected-box IoU needs few)
 
@@ -51,7 +55,7 @@ def object_set_prompts(object_set: ObjectSetMemory) -> list[PromptEntry]:
 
 
 def cue_record(s_dis: float, e_app: float, g_dis: float) -> CueRecord:
-    """The object-set statistics and the cue weights they fix (paper Sec. 3.3, ``runtime/cues.py``)."""
+    """The object-set statistics and the cue weights they fix (paper Sec. 3.3, ``artifacts/cue_weights.py``)."""
     w = cues.cue_weights(s_dis, e_app, g_dis)
     return CueRecord(s_dis=float(s_dis), e_app=float(e_app), g_dis=float(g_dis), w_sem=float(w.w_sem),
                      w_app=float(w.w_app), w_geo=float(w.w_geo), lambda_sem=cues.LAMBDA_SEM, tau_app=cues.TAU_APP)
@@ -93,8 +97,6 @@ def _external_data_files(graph: Path) -> list[Path]:
 
 
 def template_descriptors(object_set: ObjectSetMemory, extractor, patch_dtype: str) -> dict[str, np.ndarray]:
-    from tqdm import tqdm
-
     cls, patches, valid = [], [], []
     for obj in tqdm(object_set.objects, desc="template descriptors", unit="object", leave=False):
         c, p, v = extractor.describe_templates(obj.templates)
@@ -131,8 +133,6 @@ def pack_bundle(
     bundle) turns on the precision gate: the template descriptors of both graphs are compared and the
     bundle is refused below ``min_cosine`` (``precision_gate``).
     """
-    from clon.runtime.descriptors import DescriptorExtractor
-
     osm = object_set if isinstance(object_set, ObjectSetMemory) else load_object_set(object_set)
     if not osm.objects:
         raise PackError("the object set has no objects")
@@ -152,8 +152,6 @@ def pack_bundle(
     del extractor  # one graph's session in memory at a time
     gate = None
     if reference_descriptor is not None:
-        from clon.export.quantize import precision_gate
-
         ref = DescriptorExtractor(make_session(Path(reference_descriptor), options))
         gate = precision_gate(template_descriptors(osm, ref, "float32"), arrays, precision, min_cosine)
         del ref
@@ -161,8 +159,6 @@ def pack_bundle(
     s_dis = cues.s_dis(prototypes)
 
     if sam3:
-        from clon.runtime.text_encoder import TextEncoder, embedding_table_rows
-
         encoder = TextEncoder(make_session(graphs["sam3_text"], options), tokenizer,
                               embedding_rows=embedding_table_rows(graphs["sam3_text"]))
         features, mask = encoder.embed([p.text for p in prompts])

@@ -18,6 +18,8 @@ import numpy as np
 
 from clon.artifacts.manifest import GRAPH_SIGNATURES, SAM3_GRAPHS
 from clon.errors import ClonError
+from clon.runtime.sessions import make_session
+from clon.runtime.text_encoder import load_tokenizer
 
 from .models import unwrap
 from .quantize import PRECISION_TOLERANCE, check_precision
@@ -85,8 +87,6 @@ def check(report: dict, tolerance: float, ranges: dict) -> None:
 
 
 def _session(path: Path, session_options=None):
-    from clon.runtime.sessions import make_session
-
     return make_session(Path(path), session_options)
 
 
@@ -212,8 +212,6 @@ def parity_tokenizer(exported):
     """The exported tokenizer.json, read as the runtime will read it (or the tokenizer object given)."""
     tokenizer = getattr(exported, "tokenizer", None)
     if tokenizer is not None and not hasattr(tokenizer, "encode_batch"):
-        from clon.runtime.text_encoder import load_tokenizer
-
         tokenizer = load_tokenizer(tokenizer)
     return tokenizer
 

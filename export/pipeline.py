@@ -48,8 +48,8 @@ def _step(msg: str) -> float:
 def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: ExportOptions) -> Path:
     """One model in memory at a time: the descriptor is loaded, exported, checked and released before
     SAM 3 is loaded. Parity computes transformers' outputs (sdpa, 2 prompts at a time), frees the model,
-    then runs the graphs one session at a time (full size, peak RSS 17.7 -> 8.8 -> 5.7 GB:
-    benchmarks/results/cpu_full/export_rss*.json)."""
+    then runs the graphs one session at a time, so a model and a graph session are never in memory
+    together (full size: peak RSS 5.7 GB, benchmarks/results/cpu_full/export_rss*.json)."""
     from clon.export.descriptor_backbones import get_descriptor
     from clon.export.dinov3_onnx import dinov3_preprocessing
     from clon.export.models import free_model, get_sam3

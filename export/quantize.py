@@ -6,9 +6,11 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
+
+from clon.artifacts.manifest import PRECISIONS
 from clon.errors import ClonError
 
-PRECISIONS = ("fp32", "fp16", "int8")
 # Parity tolerance (relative to each output's range) used for each precision when the caller asks for
 # the fp32 default: fp16/int8 cannot reach 1e-4, so their bound is the precision's own.
 PRECISION_TOLERANCE = {"fp32": 1e-4, "fp16": 2e-2, "int8": 0.25}
@@ -106,8 +108,6 @@ class PrecisionGateError(PrecisionError):
 
 
 def _row_cosines(a, b):
-    import numpy as np
-
     a = np.asarray(a, np.float64).reshape(-1, np.shape(a)[-1])
     b = np.asarray(b, np.float64).reshape(-1, np.shape(b)[-1])
     den = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
@@ -118,8 +118,6 @@ def precision_gate(reference: dict, converted: dict, precision: str, min_cosine:
     """Cosine of each template's class descriptor (and of its valid patch descriptors) to fp32;
     raises ``PrecisionGateError`` when the lowest class cosine is below the bound. Returns the record
     kept in the manifest (``precision_gate``)."""
-    import numpy as np
-
     check_precision(precision)
     bound = float(DESCRIPTOR_MIN_COSINE.get(precision, 1.0) if min_cosine is None else min_cosine)
     cls = _row_cosines(reference["template_cls"], converted["template_cls"])

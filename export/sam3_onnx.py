@@ -15,8 +15,11 @@ deliberate deviations keep the per-prompt cost down, all exact up to float round
 
 from __future__ import annotations
 
+import gc
 import json
 import time
+import types
+import warnings
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
@@ -68,7 +71,7 @@ def vit_attention_forward(self, hidden_states, position_embeddings, **kwargs):
     The stock forward transposes q/k/v to [B, heads, L, d] for the rotary embedding and the fused
     attention transposes them back, 5 full-tensor copies per layer; here the rotary cos/sin broadcast
     over the heads and the tokens go to :func:`attend_tokens` as they are (one full-size windowed layer's
-    rotary part: 73 -> 44 ms in onnxruntime). Same arithmetic as the stock forward (parity checks it).
+    rotary part in onnxruntime: 44 ms, 73 ms with the transposes). Same arithmetic as the stock forward (parity checks it).
     """
     from transformers.models.sam3.modeling_sam3 import rotate_pairwise
 
@@ -90,8 +93,6 @@ def vision_attention(sam3):
     global layers attend over all g^2 = 5184 tokens at full size: [16, 5184, 5184] scores, 1.7 GB per
     layer, unfused). Set on the backbone's attention modules only, and only while exporting, so parity
     compares against the stock model."""
-    import types
-
     modules = [m for m in sam3.vision_encoder.modules() if type(m).__name__ == "Sam3ViTRoPEAttention"]
     for m in modules:
         m.forward = types.MethodType(vit_attention_forward, m)
@@ -233,7 +234,6 @@ def export_graph(module, args, path: Path, input_names, output_names, dynamic_sh
     n_bytes = sum(p.numel() * p.element_size() for p in module.parameters())
     if external is None:
         external = n_bytes > EXTERNAL_DATA_BYTES
-    import warnings
 
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -272,8 +272,6 @@ def forget_rewriter_graphs() -> None:
     (``onnxscript/rewriter/_matcher.py``). That graph's values wrap the exported module's parameters, which
     are views of the checkpoint file that ``from_pretrained`` maps as one piece: one kept parameter kept all
     of SAM 3 resident after the model was freed (3 GB at full size, measured)."""
-    import gc
-
     from onnxscript.rewriter._matcher import PatternMatcher
 
     for obj in gc.get_objects():

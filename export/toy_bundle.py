@@ -1,5 +1,7 @@
-"""Weight-free fixtures for tests and the server load benchmark: a toy DINOv3-shaped descriptor graph and
-toy bundles.
+"""Weight-free bundles: a toy DINOv3-shaped descriptor graph, toy bundles packed through the exporter's one
+writer, and random template arrays of the real shapes. The MuJoCo pick packs its rendered templates with
+``toy_bundle`` when it runs without SAM 3 (``robot.sim.runtime``); the tests and the latency and server load
+benchmarks use the rest, so this sits below robot and benchmarks.
 
 The graph has the ``dinov3`` contract (``pixel_values`` [B,3,224,224] -> ``cls_token`` [B,D],
 ``patch_tokens`` [B,196,D]) built from a fixed random 16 x 16 patch embedding + tanh, so it is
@@ -9,16 +11,23 @@ end-to-end tests. ``onnx`` is imported only inside (it is not needed to *run* a 
 
 from __future__ import annotations
 
+import json
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from clon.artifacts.manifest import IMAGENET_MEAN, IMAGENET_STD, CueRecord, ObjectEntry, PromptEntry
+from clon.artifacts.object_set import (N_TEMPLATES, LinguisticMemory, ObjectInfo, ObjectSetMemory, OnboardedObject,
+                                       Templates)
+from clon.export.pack import cue_record, write_packed
+from clon.runtime.descriptors import DescriptorExtractor
+from clon.runtime.sessions import make_session
+
 
 def toy_dinov3_graph(path: str | os.PathLike, dim: int = 32, size: int = 224, patch: int = 16, seed: int = 0) -> Path:
     """Write the toy descriptor graph to ``path`` and return it."""
-    import json
-
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -50,7 +59,7 @@ def toy_dinov3_graph(path: str | os.PathLike, dim: int = 32, size: int = 224, pa
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 9
-    prep = {"size": size, "patch": patch, "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225], "resize": "bilinear-antialias"}
+    prep = {"size": size, "patch": patch, "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD), "resize": "bilinear-antialias"}
     for k, v in {"clon.graph": "dinov3", "clon.preprocessing": json.dumps(prep), "clon.toy": "true"}.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = k, v
@@ -77,13 +86,6 @@ def toy_bundle(
 
     No SAM 3 graphs: run it with a ``proposal_source``. The manifest says the weights are random.
     """
-    import tempfile
-
-    from clon.artifacts.manifest import CueRecord, ObjectEntry, PromptEntry
-    from clon.export.pack import write_packed
-    from clon.runtime.descriptors import DescriptorExtractor
-    from clon.runtime.sessions import make_session
-
     work = Path(work_dir or tempfile.mkdtemp(prefix="clon-toy-"))
     graph = toy_dinov3_graph(work / "dinov3.onnx", dim=dim)
     ext = DescriptorExtractor(make_session(graph))
@@ -109,16 +111,44 @@ def toy_bundle(
                         precision="fp32")
 
 
+def _random_rotations(n: int, rng) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], axis=1)
+
+
+def synthetic_object_arrays(n_objects: int, dim: int, n_patches: int, seed: int = 0, n_views: int = N_TEMPLATES,
+                            n_points: int = 2048) -> dict[str, np.ndarray]:
+    """Template descriptors, poses and geometry of the right shapes and dtypes (random values).
+
+    The benchmark does not render and describe 42 templates per object (33 x 42 ViT-L passes would
+    take longer than the benchmark): scoring cost depends only on these shapes, not on the values.
+    """
+    rng = np.random.default_rng(seed)
+    c, v = int(n_objects), int(n_views)
+    sizes = rng.uniform(30, 180, (c, 3))
+    pts = (rng.uniform(-0.5, 0.5, (c, n_points, 3)) * sizes[:, None, :]).astype(np.float32)
+    return {
+        "template_cls": rng.normal(size=(c, v, dim)).astype(np.float32),
+        "template_patches": rng.normal(size=(c, v, n_patches, dim)).astype(np.float16),
+        "template_patch_valid": (rng.uniform(size=(c, v, n_patches)) < 0.6).astype(np.uint8),
+        "template_R": _random_rotations(c * v, rng).reshape(c, v, 3, 3),
+        "template_t_mm": np.tile(np.array([0.0, 0.0, 400.0]), (c, v, 1)),
+        "model_points_mm": pts,
+        "bbox_size_mm": sizes,
+        "diameter_mm": np.linalg.norm(sizes, axis=1),
+    }
+
+
 def minimal_bundle(out_path: str | os.PathLike, n_objects: int = 2, extra_manifest: dict | None = None,
                    work_dir: str | os.PathLike | None = None) -> Path:
     """The smallest bundle the reader accepts: the toy descriptor graph (32-px crops, 2 x 2 patches) and
     synthetic template arrays for ``n_objects`` objects (no SAM 3); ``extra_manifest`` is stored as is."""
-    import tempfile
-
-    from clon.artifacts.manifest import ObjectEntry, PromptEntry
-    from clon.benchmarks.latency.synthetic import synthetic_object_arrays
-    from clon.export.pack import cue_record, write_packed
-
     work = Path(work_dir or tempfile.mkdtemp(prefix="clon-toy-"))
     graph = toy_dinov3_graph(work / "dinov3.onnx", dim=8, size=32)
     arrays = synthetic_object_arrays(n_objects, dim=8, n_patches=4, n_views=2, n_points=5)
@@ -131,8 +161,6 @@ def minimal_bundle(out_path: str | os.PathLike, n_objects: int = 2, extra_manife
 
 def toy_object_set(n_objects: int = 2, views: int = 3):
     """A small onboarded set in memory: flat-coloured rectangles as templates (descriptor tests)."""
-    from clon.artifacts.object_set import LinguisticMemory, ObjectInfo, ObjectSetMemory, OnboardedObject, Templates
-
     rng = np.random.default_rng(0)
     objs = []
     for i in range(n_objects):

@@ -6,6 +6,7 @@ import argparse
 
 from clon import cli_args
 from clon.display import printable
+from clon.fileio import check_output_dir, remove_stale_temps
 
 VLM_HELP = """where the linguistic memory comes from:
   fallback             no model: dominant template colour ("Yellow object"), labelled colour-fallback
@@ -48,8 +49,6 @@ def register(sub) -> None:
 
 
 def run_onboard(args) -> int:
-    from clon.fileio import check_output_dir, remove_stale_temps
-
     out = check_output_dir(args.out, "--out")
     if out.is_dir():
         remove_stale_temps(out)  # temps of a killed run (object folders: the object set cleans its own)

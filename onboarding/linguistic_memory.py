@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import warnings
 
+import cv2
 import numpy as np
 
+from clon.artifacts.manifest import GENERIC_PROMPTS
 from clon.artifacts.object_set import (
-    GENERIC_PROMPTS,
     MAX_PHRASE_WORDS,
     MAX_PHRASES,
     N_MEMORY_VIEWS,
@@ -141,8 +142,6 @@ def parse_phrases(answer: str, max_phrases: int = MAX_PHRASES, max_words: int = 
 
 def crop_view(rgb: np.ndarray, mask: np.ndarray, side: int = VLM_IMAGE_SIDE, margin: float = 0.1) -> np.ndarray:
     """Crop a template to its object (+margin), pad to a black square, resize to ``side``."""
-    import cv2
-
     ys, xs = np.nonzero(mask)
     if ys.size == 0:
         crop = rgb
@@ -169,8 +168,6 @@ _HUES = (("Red", 0, 8), ("Orange", 8, 20), ("Yellow", 20, 35), ("Green", 35, 85)
 
 def colour_names(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """A colour name per masked pixel (black/white/gray by value/saturation, else by hue; brown = dark orange)."""
-    import cv2
-
     hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)[np.asarray(mask, bool)]
     h, s, v = hsv[:, 0].astype(int), hsv[:, 1].astype(int), hsv[:, 2].astype(int)
     names = np.empty(len(h), dtype=object)

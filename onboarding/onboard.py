@@ -14,6 +14,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from clon import __version__
 from clon.artifacts import object_set as osf
@@ -22,7 +23,9 @@ from clon.errors import ClonError
 from clon.onboarding import linguistic_memory as lm
 from clon.onboarding import vlm
 from clon.onboarding.meshes import ObjectModel, load_object_inputs
-from clon.runtime import cues
+from clon.artifacts import cue_weights as cues
+from clon.onboarding.render import (DISTANCE_PER_DIAMETER, LINEMOD_K, TEMPLATE_HEIGHT, TEMPLATE_WIDTH, SceneRenderer,
+                                    render_templates)
 
 N_MODEL_POINTS = 2048
 RENDER_VERSION = 1  # bump when the template renderer changes, to invalidate reused objects
@@ -65,8 +68,6 @@ def _file_digest(path: Path) -> str:
 
 def object_fingerprint(model: ObjectModel, config: OnboardConfig, index: int, vlm_extra: str = "") -> str:
     """Hash of everything an onboarded object depends on: mesh bytes, info, units, render + VLM settings."""
-    from clon.onboarding.render import DISTANCE_PER_DIAMETER, LINEMOD_K, TEMPLATE_HEIGHT, TEMPLATE_WIDTH
-
     payload = {
         "mesh_sha256": _file_digest(model.source),
         "obj_id": model.info.obj_id, "name": model.info.name, "index": index,
@@ -90,8 +91,6 @@ def sample_model_points(mesh, n: int = N_MODEL_POINTS, seed: int = 0) -> np.ndar
 
 def onboard_object(model: ObjectModel, index: int, backend, config: OnboardConfig, renderer) -> tuple[OnboardedObject, float]:
     """Render, describe and measure one object; returns it and its render time (s)."""
-    from clon.onboarding.render import render_templates
-
     timing: list = []
     templates = render_templates(model.mesh, model.info.diameter_mm, renderer=renderer,
                                  distance_mm=config.distance_mm, timing=timing)
@@ -113,8 +112,6 @@ def _summary(obj: OnboardedObject) -> OnboardedObject:
 def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
     """Onboard an object set (BOP models folder or mesh files) into ``config.out``."""
     import warnings
-
-    from tqdm import tqdm
 
     out = Path(config.out)
     models = load_object_inputs(inputs, config.units, config.names)
@@ -152,8 +149,6 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
                 report.reused.append(oid)
                 continue
             if renderer is None:
-                from clon.onboarding.render import LINEMOD_K, TEMPLATE_HEIGHT, TEMPLATE_WIDTH, SceneRenderer
-
                 renderer = SceneRenderer(TEMPLATE_WIDTH, TEMPLATE_HEIGHT, LINEMOD_K)
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
@@ -177,7 +172,6 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
     e = float(np.mean([s.e_app for s in summaries]))  # every object has the same N_T views
     memory = ObjectSetMemory(objects=summaries, e_app=e, g_dis=g, metadata=config.metadata,
                              generic_prompts=lm.generic_prompts_for(backend), clon_version=__version__)
-    from clon.onboarding.render import DISTANCE_PER_DIAMETER, LINEMOD_K, TEMPLATE_HEIGHT, TEMPLATE_WIDTH
 
     osf.write_manifest(out, memory, extra={"onboarding": {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),

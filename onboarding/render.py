@@ -17,6 +17,7 @@ become exact pixel-centre coverage, so depth > 0 == mask without blended edges).
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 import time
 from dataclasses import dataclass
@@ -57,7 +58,6 @@ def _select_platform() -> str:
     global _PLATFORM
     if _PLATFORM is not None:
         return _PLATFORM
-    import ctypes.util
 
     requested = os.environ.get("PYOPENGL_PLATFORM")
     if requested:

@@ -25,6 +25,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from clon.artifacts.manifest import GENERIC_OBJECT_ID
@@ -51,8 +52,6 @@ class VLMBackend:
 
 
 def _png_b64(img: np.ndarray) -> str:
-    import cv2
-
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
     if not ok:
         raise VLMError("could not PNG-encode a template view")

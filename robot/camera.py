@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from clon import decode_check
@@ -13,8 +14,6 @@ class CameraError(ClonError):
 
 
 def capture_frame(image: str | None = None, camera: int | None = None, warmup: int = 5) -> np.ndarray:
-    import cv2
-
     if image is not None:
         return decode_check.read_image_file(image, cv2.IMREAD_COLOR, CameraError)
     if camera is None:

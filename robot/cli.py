@@ -1,12 +1,24 @@
-"""`clon robot ...`: scan, calibrate, sim-bus, table-calibrate, pick (SO-101 over a Feetech bus).
+"""`clon robot ...`: scan, status, recover, calibrate, sim-bus, table-calibrate, pick (SO-101 over a Feetech bus).
 
-Only the standard library is imported at module level; numpy/OpenCV/the SDK load inside handlers.
+The ``clon`` CLI imports this module on every start-up, so only the standard library and clon's own
+standard-library-only modules (``errors``, ``fileio``, the control table, the SO-101 motor list) are imported
+at module level; numpy, OpenCV and the SDK load inside the handler of the subcommand that needs them.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import select
 import sys
+import time
+from dataclasses import asdict
+
+from clon.errors import ClonError
+from clon.fileio import write_image_atomic
+from clon.robot.feetech.control_table import BAUDRATES
+from clon.robot.so101 import SO101_MOTORS
 
 BAUD_HELP = "bus baud rate (SO-101 default 1000000)"
 
@@ -24,7 +36,16 @@ def register(sub) -> None:
         "(LeRobot's file format), calibrate the top-down camera to the table, and pick a detected object.",
     )
     rsub = robot.add_subparsers(dest="robot_command", metavar="ROBOT_COMMAND", required=True)
+    _add_scan(rsub)
+    _add_status(rsub)
+    _add_recover(rsub)
+    _add_calibrate(rsub)
+    _add_sim_bus(rsub)
+    _add_table_calibrate(rsub)
+    _add_pick(rsub)
 
+
+def _add_scan(rsub) -> None:
     p = rsub.add_parser("scan", help="list the motors answering on the bus",
                         description="Broadcast-ping the bus and list every motor (id, model, SO-101 name). "
                         "With --all-baudrates every supported rate is tried.")
@@ -32,6 +53,8 @@ def register(sub) -> None:
     p.add_argument("--all-baudrates", action="store_true", help="try every STS3215 baud rate")
     p.set_defaults(func=_scan)
 
+
+def _add_status(rsub) -> None:
     p = rsub.add_parser("status", help="per-motor telemetry and the pre-flight verdict (one table, or --json)",
                         description="Read every motor once: position, temperature, voltage, load, current, moving, "
                         "torque, latched hardware-error bits and the bus's retry counts, then the pre-flight check "
@@ -45,6 +68,8 @@ def register(sub) -> None:
     p.add_argument("--interval", type=float, default=0.5, help="seconds between refreshes with --watch")
     p.set_defaults(func=_status)
 
+
+def _add_recover(rsub) -> None:
     p = rsub.add_parser("recover", help="after an overload: torque off, wait, clear, re-enable at a reduced torque",
                         description="The way out of an overload: torque off on every motor (this releases the "
                         "STS3215's tripped protection), wait --wait seconds, check that no error bit is still "
@@ -58,6 +83,8 @@ def register(sub) -> None:
     p.add_argument("--no-enable", action="store_true", help="clear only; leave torque off")
     p.set_defaults(func=_recover)
 
+
+def _add_calibrate(rsub) -> None:
     p = rsub.add_parser("calibrate", help="interactive LeRobot-style calibration, writes LeRobot's JSON",
                         description="LeRobot's SO-101 procedure: put the arm in the middle of its range (ENTER), "
                         "then move every joint through its full range (ENTER to stop). Offsets and limits are "
@@ -68,6 +95,8 @@ def register(sub) -> None:
                    help="skip LeRobot's motor configuration (return delay 0, acceleration 254, P=16 I=0 D=32)")
     p.set_defaults(func=_calibrate)
 
+
+def _add_sim_bus(rsub) -> None:
     p = rsub.add_parser("sim-bus", help="start a simulated STS3215 bus on a pseudo-terminal and print its port",
                         description="Six simulated STS3215 motors (ids 1-6) behind a pty, speaking the real "
                         "protocol; use the printed port with every other `clon robot` command. Ctrl-C stops it.")
@@ -81,6 +110,8 @@ def register(sub) -> None:
     p.add_argument("--calibration-out", help="also write that nominal calibration as LeRobot JSON here")
     p.set_defaults(func=_sim_bus)
 
+
+def _add_table_calibrate(rsub) -> None:
     p = rsub.add_parser("table-calibrate", help="camera-to-table homography from ArUco markers",
                         description="Detect the ArUco markers of --layout in one top-down frame, fit the pixel -> "
                         "table homography, save it (--out) and a check image with the markers and table grid. "
@@ -98,6 +129,8 @@ def register(sub) -> None:
     p.add_argument("--base-out", help="base-to-table JSON to write (needs --base-xyz)")
     p.set_defaults(func=_table_calibrate)
 
+
+def _add_pick(rsub) -> None:
     p = rsub.add_parser(
         "pick", help="detect an object, pick it and place it",
         description="Capture a frame, detect --object (local bundle, detection server, or the --sim stand-in), "
@@ -176,8 +209,6 @@ def _count(text: str) -> int:
 # ---- handlers -------------------------------------------------------------------------------------
 def _scan(args) -> int:
     from clon.robot.feetech.bus import FeetechBus
-    from clon.robot.feetech.control_table import BAUDRATES
-    from clon.robot.so101 import SO101_MOTORS
 
     names = {m.id: m.name for m in SO101_MOTORS}
     rates = BAUDRATES if args.all_baudrates else (args.baudrate,)
@@ -203,11 +234,6 @@ def _scan(args) -> int:
 
 
 def _status(args) -> int:
-    import json
-    import math
-    import time
-
-    from clon.errors import ClonError
     from clon.robot.feetech.bus import FeetechBus
     from clon.robot.motor_calibration import load_calibration
     from clon.robot.telemetry import calibration_problems, format_table, preflight_problems, read_telemetry
@@ -225,8 +251,6 @@ def _status(args) -> int:
             tel = read_telemetry(bus)
             problems = preflight_problems(tel) + (calibration_problems(cal, bus) if cal is not None else [])
             if args.json:
-                from dataclasses import asdict
-
                 print(json.dumps({"motors": {n: asdict(t) for n, t in tel.items()}, "preflight": problems}), flush=True)
             else:
                 print(format_table(tel))
@@ -237,9 +261,6 @@ def _status(args) -> int:
 
 
 def _recover(args) -> int:
-    import math
-
-    from clon.errors import ClonError
     from clon.robot.feetech.bus import FeetechBus
     from clon.robot.motor_calibration import load_calibration
     from clon.robot.recover import recover
@@ -268,10 +289,9 @@ def _recover(args) -> int:
 
 
 def _calibrate(args) -> int:
-    import select
-
-    from clon.robot.feetech.bus import FeetechBus, TorqueOffError, torque_report
-    from clon.robot.motor_calibration import run_calibration
+    from clon.robot.feetech.bus import FeetechBus
+    from clon.robot.feetech.errors import TorqueOffError, torque_report
+    from clon.robot.motor_calibration import calibrate_motors
 
     def wait(msg: str) -> None:
         input(msg)
@@ -291,7 +311,7 @@ def _calibrate(args) -> int:
     try:
         if not args.no_configure:
             bus.configure_lerobot()
-        cal = run_calibration(bus, wait, enter_pressed, show)
+        cal = calibrate_motors(bus, wait, enter_pressed, show)
     except KeyboardInterrupt:
         print(f"\ncalibration interrupted (Ctrl-C); {torque_report(bus.disconnect(), bus.motors)}", file=sys.stderr)
         raise
@@ -310,7 +330,6 @@ def _calibrate(args) -> int:
 
 
 def _parse_fault(text: str) -> tuple[int, str, int]:
-    from clon.errors import ClonError
     from clon.robot.sim.bus import FAULTS
 
     try:
@@ -324,16 +343,8 @@ def _parse_fault(text: str) -> tuple[int, str, int]:
 
 
 def _sim_bus(args) -> int:
-    import time
-
     from clon.robot.motor_calibration import default_calibration
-    from clon.robot.so101 import SO101_MOTORS
     from clon.robot.sim.bus import SimBus
-
-    import math
-
-    from clon.errors import ClonError
-    from clon.robot.feetech.control_table import BAUDRATES
 
     if not (math.isfinite(args.speed) and 0 < args.speed <= 100_000):
         raise ClonError(f"--speed {args.speed}: expected a motor speed in (0, 100000] ticks/s")
@@ -373,8 +384,6 @@ def _grab(image: str | None, camera: int | None):
 
 
 def _table_calibrate(args) -> int:
-    from clon.errors import ClonError
-    from clon.fileio import write_image_atomic
     from clon.robot.table_calibration import DEFAULT_LAYOUT, BaseToTable, MarkerLayout, calibrate_table, check_image
 
     if args.base_out and not args.base_xyz:

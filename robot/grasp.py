@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from clon.artifacts.bop_results import rle_to_mask
 from clon.errors import ClonError
 from clon.robot.kinematics import fk
 
@@ -165,8 +166,6 @@ def record_mask(rec: dict, shape: tuple[int, int]) -> np.ndarray | None:
     if rec.get("mask") is not None:
         m = np.asarray(rec["mask"], bool)
     elif rec.get("segmentation") is not None:
-        from clon.artifacts.bop_results import rle_to_mask
-
         m = rle_to_mask(rec["segmentation"])
     else:
         return None

@@ -123,6 +123,20 @@ def _residual_and_jacobian(q, target, approach, w_dir, roll_goal, w_roll, offset
     return r, jac
 
 
+# Seeds for the solve (rad, pan first): the arm folded a few ways, so that one of them converges into each
+# elbow/wrist configuration a top-down grasp can take.
+_SEED_POSES = np.array(
+    [
+        [0.0, 0.0, 0.0, 0.0],
+        [0.0, -0.5, 0.5, 1.0],
+        [0.0, 0.5, -0.5, 1.0],
+        [0.0, 0.8, -1.2, 1.0],
+        [0.0, -0.8, 1.2, 0.5],
+        [0.0, 1.2, -0.3, 0.3],
+    ]
+)
+
+
 def solve_ik(
     target,
     approach=DOWN,
@@ -151,17 +165,8 @@ def solve_ik(
     hi = URDF_UPPER if upper is None else np.minimum(URDF_UPPER, upper)
     pan0 = math.atan2(target[1], target[0])
     if seeds is None:
-        seeds = np.array(
-            [
-                [0.0, 0.0, 0.0, 0.0, roll],
-                [0.0, -0.5, 0.5, 1.0, roll],
-                [0.0, 0.5, -0.5, 1.0, roll],
-                [0.0, 0.8, -1.2, 1.0, roll],
-                [0.0, -0.8, 1.2, 0.5, roll],
-                [0.0, 1.2, -0.3, 0.3, roll],
-            ]
-        )
-    w_dir, w_roll = float(approach_weight), 1e-3
+        seeds = np.column_stack([_SEED_POSES, np.full(len(_SEED_POSES), roll)])
+    goal = (target, approach, float(approach_weight), roll, 1e-3, tool_offset)
     best: IKResult | None = None
     for seed in seeds:
         # The seed as given (continuity with the previous pose), then with pan aimed at the target's
@@ -169,32 +174,10 @@ def solve_ik(
         for pan in (seed[0], -pan0, pan0):
             qi = np.clip(np.array(seed, dtype=float), lo, hi)
             qi[0] = np.clip(pan, lo[0], hi[0])
-            lam = 1e-3
-            r, jac = _residual_and_jacobian(qi, target, approach, w_dir, roll, w_roll, tool_offset)
-            cost = float(r @ r)
-            for _ in range(max_iter):
-                h = jac.T @ jac
-                step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), -jac.T @ r)
-                cand = np.clip(qi + step, lo, hi)
-                r2, jac2 = _residual_and_jacobian(cand, target, approach, w_dir, roll, w_roll, tool_offset)
-                cost2 = float(r2 @ r2)
-                if cost2 < cost:
-                    stalled = cost - cost2 < 1e-10 * cost or cost2 < 1e-24
-                    qi, r, jac, cost = cand, r2, jac2, cost2
-                    lam = max(lam / 3.0, 1e-9)
-                    if stalled or np.linalg.norm(step) < 1e-10:
-                        break
-                else:
-                    lam *= 4.0
-                    if lam > 1e8:
-                        break
-            tool = fk(qi)
-            perr = float(np.linalg.norm(tool_point(tool, tool_offset) - target))
-            aerr = float(math.acos(np.clip(tool[:3, APPROACH_AXIS] @ approach, -1.0, 1.0)))
-            res = IKResult(qi, perr, aerr)
-            if best is None or (perr + 0.01 * aerr) < (best.position_error + 0.01 * best.approach_error):
+            res = _ik_result(_damped_least_squares(qi, goal, lo, hi, max_iter), target, approach, tool_offset)
+            if best is None or _miss(res) < _miss(best):
                 best = res
-            if perr <= position_tol * 0.25 and aerr <= approach_tol:
+            if res.position_error <= position_tol * 0.25 and res.approach_error <= approach_tol:
                 return res
     assert best is not None
     if best.position_error > position_tol or best.approach_error > approach_tol:
@@ -205,3 +188,42 @@ def solve_ik(
             f"{math.degrees(approach_tol):.1f} deg)"
         )
     return best
+
+
+def _damped_least_squares(qi: np.ndarray, goal: tuple, lo: np.ndarray, hi: np.ndarray, max_iter: int) -> np.ndarray:
+    """Levenberg-Marquardt from ``qi`` inside the limits: a step is kept only if it lowers the residual
+    (the damping then relaxes), else the damping grows; stops when the cost stalls or the damping explodes.
+    ``goal``: the ``_residual_and_jacobian`` arguments after ``q``."""
+    lam = 1e-3
+    r, jac = _residual_and_jacobian(qi, *goal)
+    cost = float(r @ r)
+    for _ in range(max_iter):
+        h = jac.T @ jac
+        step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), -jac.T @ r)
+        cand = np.clip(qi + step, lo, hi)
+        r2, jac2 = _residual_and_jacobian(cand, *goal)
+        cost2 = float(r2 @ r2)
+        if cost2 < cost:
+            stalled = cost - cost2 < 1e-10 * cost or cost2 < 1e-24
+            qi, r, jac, cost = cand, r2, jac2, cost2
+            lam = max(lam / 3.0, 1e-9)
+            if stalled or np.linalg.norm(step) < 1e-10:
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e8:
+                break
+    return qi
+
+
+def _miss(res: IKResult) -> float:
+    """Which of two poses is closer: position error first, 1 cm per 1 rad of approach error."""
+    return res.position_error + 0.01 * res.approach_error
+
+
+def _ik_result(q: np.ndarray, target: np.ndarray, approach: np.ndarray, tool_offset: np.ndarray | None) -> IKResult:
+    """How far the pose ``q`` misses: the tool point's distance from ``target``, the approach axis's angle."""
+    tool = fk(q)
+    perr = float(np.linalg.norm(tool_point(tool, tool_offset) - target))
+    aerr = float(math.acos(np.clip(tool[:3, APPROACH_AXIS] @ approach, -1.0, 1.0)))
+    return IKResult(q, perr, aerr)

@@ -1,4 +1,5 @@
-"""LeRobot's calibration file for the SO-101, ticks <-> joint angles, and the calibration procedure.
+"""LeRobot's motor calibration for the SO-101 (servo homing offsets and ranges): its file, ticks <-> joint
+angles, and the calibration procedure (``calibrate_motors``).
 
 The file is LeRobot's own JSON (``{motor: {id, drive_mode, homing_offset, range_min, range_max}}``), so
 an arm calibrated with ``lerobot-calibrate`` is reused as is, and a file written here works in LeRobot.
@@ -334,7 +335,7 @@ def check_against_bus(cal: Calibration, bus) -> None:
         )
 
 
-def run_calibration(
+def calibrate_motors(
     bus,
     wait_for_user: Callable[[str], None],
     recording_done: Callable[[], bool],

@@ -19,15 +19,31 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from clon.errors import ClonError
-from clon.robot.feetech.bus import BusError, MotorOverloadError, PortLostError, torque_report
+from clon.robot.feetech.errors import BusError, MotorOverloadError, PortLostError, torque_report
 from clon.robot.motor_calibration import Calibration, CalibrationRangeError
 from clon.robot.feetech.control_table import MAX_TICK, RegisterValueError, check_motion_register
+from clon.robot.grasp import (
+    GraspChoice,
+    grasp_height_from_depth,
+    mask_grasp_axis,
+    record_mask,
+    roll_for_jaw_yaw,
+    table_yaw_to_base,
+)
 from clon.robot.kinematics import DOWN, GRASP_POINT, UnreachableError, fk, solve_ik, tool_point
 from clon.robot.so101 import ARM_JOINTS, ARM_OVERLOAD_PCT, GRIPPER_GRASP_TORQUE_LIMIT, GRIPPER_OVERLOAD_PCT
 from clon.robot.table_calibration import BaseToTable, TableCalibration
 from clon.robot.telemetry import preflight
 
 DetectionSource = Callable[[np.ndarray], list[dict]]  # rgb -> runtime records
+
+
+def bundle_label(bundle: str, random_weights: bool, source: str = "sam3") -> str:
+    """What `clon robot pick --bundle` prints as its detector: says RANDOM WEIGHTS when the bundle has them."""
+    label = f"CLON runtime (bundle {bundle}, proposals: {source})"
+    if random_weights:
+        label += " - RANDOM WEIGHTS: its detections are meaningless, the pick will likely miss"
+    return label
 
 
 class NoDetectionError(ClonError):
@@ -192,8 +208,6 @@ def _ik_deg(xyz, cal: Calibration, yaw_deg: float, seed: np.ndarray | None, what
 def grasp_roll_deg(target_table, close_yaw_table_deg: float, height_m: float, base: BaseToTable,
                    cal: Calibration) -> float:
     """Wrist roll (deg) that closes the jaws along ``close_yaw_table_deg`` (table frame) at the grasp point."""
-    from clon.robot.grasp import roll_for_jaw_yaw, table_yaw_to_base
-
     p = base.table_to_base(target_table, height_m)
     lo, hi = cal.joint_limits_deg("wrist_roll")
     return roll_for_jaw_yaw(lambda r: np.radians(_ik_deg(p, cal, r, None, "grasp", strict=True)),
@@ -205,8 +219,6 @@ def choose_grasp(rec: dict, target_table, frame_shape, table: TableCalibration, 
                  height_m: float | None = None, depth_m: np.ndarray | None = None, k: np.ndarray | None = None,
                  default_height: float = 0.015):
     """Jaw yaw and grasp height for one detection: the flags first, then the mask (and depth), else defaults."""
-    from clon.robot.grasp import GraspChoice, grasp_height_from_depth, mask_grasp_axis, record_mask
-
     notes: list[str] = []
     mask = record_mask(rec, frame_shape)
     if height_m is None and depth_m is not None and mask is not None:
@@ -447,8 +459,8 @@ def gripper_position(joints_deg) -> np.ndarray:
 
 
 __all__ = [
-    "BusError",
     "DetectionSource",
+    "bundle_label",
     "NoDetectionError",
     "MotionError",
     "StepCapError",

@@ -4,7 +4,7 @@
 2. wait (let a hot motor cool, let a person clear what the arm ran into);
 3. check that no hardware-error bit is still latched (Status, register 65); a motor that keeps one needs a
    power cycle, and the error says so;
-4. the pre-flight check (temperature, voltage, calibration), then torque back on at a reduced Torque_Limit,
+4. the pre-flight check (temperature, voltage, motor calibration), then torque back on at a reduced Torque_Limit,
    holding the current pose (Goal_Position = Present_Position first, so nothing jumps).
 """
 
@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 
 from clon.errors import ClonError
-from clon.robot.feetech.bus import TorqueOffError, torque_report
+from clon.robot.feetech.errors import TorqueOffError, torque_report
 from clon.robot.motor_calibration import Calibration
 from clon.robot.so101 import RECOVER_TORQUE_LIMIT
 from clon.robot.telemetry import error_bits, preflight

@@ -14,10 +14,12 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from clon.errors import ClonError
 from clon.fileio import DuplicateKeyError, loads_json_strict, write_json_atomic
+from clon.runtime.viz import draw_banner
 
 
 class TableCalibrationError(ClonError):
@@ -28,8 +30,6 @@ DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_5X5_100", "D
 
 
 def _dictionary(name: str):
-    import cv2
-
     if name not in DICTIONARIES:
         raise TableCalibrationError(f"unknown ArUco dictionary {name!r}; expected one of {list(DICTIONARIES)}")
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
@@ -189,8 +189,6 @@ def _read_json(path: str | Path, what: str) -> dict:
 
 def detect_markers(image_bgr: np.ndarray, dictionary: str = "DICT_4X4_50") -> dict[int, np.ndarray]:
     """ArUco detection: id -> 4x2 corner pixels."""
-    import cv2
-
     gray = image_bgr if image_bgr.ndim == 2 else cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
     detector = cv2.aruco.ArucoDetector(_dictionary(dictionary), cv2.aruco.DetectorParameters())
     corners, ids, _ = detector.detectMarkers(gray)
@@ -208,8 +206,6 @@ def marker_centre(corners: np.ndarray) -> np.ndarray:
 
 def calibrate_table(image_bgr: np.ndarray, layout: MarkerLayout) -> TableCalibration:
     """Fit the pixel -> table homography from the layout's markers seen in one image."""
-    import cv2
-
     found = detect_markers(image_bgr, layout.dictionary)
     used = sorted(set(found) & set(layout.markers))
     if len(used) < 4:
@@ -237,8 +233,6 @@ def check_image(
     base: BaseToTable | None = None,
 ) -> np.ndarray:
     """The frame with detected markers, their ids, the table grid and (optionally) the robot base drawn on."""
-    import cv2
-
     out = image_bgr.copy() if image_bgr.ndim == 3 else cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
     found = detect_markers(image_bgr, layout.dictionary)
     if found:
@@ -265,6 +259,4 @@ def check_image(
         u, v = cal.table_to_pixel([[bx, by]])[0]
         cv2.circle(out, (int(u), int(v)), 8, (255, 0, 0), 2)
         cv2.putText(out, "robot base", (int(u) + 10, int(v)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 0, 0), 1)
-    from clon.runtime.viz import draw_banner
-
     return draw_banner(out, f"rms {cal.rms_error_m * 1000:.2f} mm, markers {cal.marker_ids}")

@@ -3,7 +3,7 @@
 One pass of sync reads gives, per motor: position, temperature, voltage, load, current, moving flag, torque,
 the latched hardware-error bits (Status register 65, the same bits as a status packet's error byte) and the
 bus's retry tally. ``preflight`` refuses to move when a motor is too hot, its supply voltage is out of range,
-it has a latched error, or the calibration file does not match what the motors store; every problem names
+it has a latched error, or the motor calibration file does not match what the motors store; every problem names
 the motor and the value.
 """
 
@@ -16,24 +16,11 @@ from clon.errors import ClonError
 from clon.robot.motor_calibration import Calibration
 from clon.robot.feetech.control_table import (
     CURRENT_UNIT_MA,
-    ERRBIT_ANGLE,
-    ERRBIT_OVERCURRENT,
-    ERRBIT_OVERHEAT,
-    ERRBIT_OVERLOAD,
-    ERRBIT_VOLTAGE,
+    ERROR_BITS,
     LOAD_UNIT_PCT,
     VOLTAGE_UNIT_V,
 )
 from clon.robot.so101 import SUPPLY_VOLTAGE_RANGE_V, TEMPERATURE_MARGIN_C
-
-ERROR_BIT_NAMES = (
-    (ERRBIT_VOLTAGE, "voltage"),
-    (ERRBIT_ANGLE, "angle"),
-    (ERRBIT_OVERHEAT, "overheat"),
-    (ERRBIT_OVERCURRENT, "overcurrent"),
-    (ERRBIT_OVERLOAD, "overload"),
-)
-
 
 class PreflightError(ClonError):
     """The arm is not fit to move (temperature, voltage, a latched error, a calibration for another arm)."""
@@ -41,7 +28,7 @@ class PreflightError(ClonError):
 
 def error_bits(status: int) -> list[str]:
     """Names of the set hardware-error bits of a Status register / status-packet error byte."""
-    return [name for bit, name in ERROR_BIT_NAMES if status & bit] + ([hex(status)] if status & ~0x2F else [])
+    return [name for bit, name in ERROR_BITS if status & bit] + ([hex(status)] if status & ~0x2F else [])
 
 
 @dataclass

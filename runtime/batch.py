@@ -25,40 +25,40 @@ class ImageResult(NamedTuple):
         return self.detections.to_bop(self.scene_id, self.im_id)
 
 
-def split_images(ds: BopDataset, targets: str = "all", scene_id: int | None = None) -> list[tuple[int, int]]:
+def split_images(dataset: BopDataset, targets: str = "all", scene_id: int | None = None) -> list[tuple[int, int]]:
     """(scene_id, im_id) pairs: every image of one scene, the images of a targets file (bop19 / bop24), or all."""
     if scene_id is not None:
-        return [(scene_id, i) for i in ds.image_ids(scene_id)]
+        return [(scene_id, i) for i in dataset.image_ids(scene_id)]
     if targets != "all":
-        return ds.target_images(targets)
-    return [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)]
+        return dataset.target_images(targets)
+    return [(s, i) for s in dataset.scene_ids() for i in dataset.image_ids(s)]
 
 
-def has_depth(ds: BopDataset, scene_id: int, im_id: int) -> bool:
+def has_depth(dataset: BopDataset, scene_id: int, im_id: int) -> bool:
     try:
-        ds.depth_path(scene_id, im_id)
+        dataset.depth_path(scene_id, im_id)
         return True
     except BopFormatError:  # no depth file for this image
         return False
 
 
-def image_inputs(ds: BopDataset, scene_id: int, im_id: int, use_depth: bool = True, require_depth: bool = True):
+def image_inputs(dataset: BopDataset, scene_id: int, im_id: int, use_depth: bool = True, require_depth: bool = True):
     """(rgb, depth_mm, K) of one image; depth and K are None when ``use_depth`` is off, or when the image has
     no depth file and ``require_depth`` is off (with it on, a missing depth file is an error)."""
-    rgb = ds.load_rgb(scene_id, im_id)
-    if not use_depth or (not require_depth and not has_depth(ds, scene_id, im_id)):
+    rgb = dataset.load_rgb(scene_id, im_id)
+    if not use_depth or (not require_depth and not has_depth(dataset, scene_id, im_id)):
         return rgb, None, None
-    return rgb, ds.load_depth_mm(scene_id, im_id), ds.cam(scene_id, im_id).K
+    return rgb, dataset.load_depth_mm(scene_id, im_id), dataset.cam(scene_id, im_id).K
 
 
-def detect_image(detect: Detect, ds: BopDataset, scene_id: int, im_id: int, use_depth: bool = True,
+def detect_image(detect: Detect, dataset: BopDataset, scene_id: int, im_id: int, use_depth: bool = True,
                  require_depth: bool = True) -> ImageResult:
-    rgb, depth, K = image_inputs(ds, scene_id, im_id, use_depth, require_depth)
+    rgb, depth, K = image_inputs(dataset, scene_id, im_id, use_depth, require_depth)
     return ImageResult(scene_id, im_id, rgb, detect(rgb, depth_mm=depth, K=K))
 
 
-def detect_split(detect: Detect, ds: BopDataset, images: Sequence[tuple[int, int]], use_depth: bool = True,
+def detect_split(detect: Detect, dataset: BopDataset, images: Sequence[tuple[int, int]], use_depth: bool = True,
                  require_depth: bool = True) -> Iterator[ImageResult]:
     """Detect over ``images`` in order, one :class:`ImageResult` per image (lazily: one image in memory)."""
     for scene_id, im_id in images:
-        yield detect_image(detect, ds, scene_id, im_id, use_depth, require_depth)
+        yield detect_image(detect, dataset, scene_id, im_id, use_depth, require_depth)

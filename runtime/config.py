@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from clon.artifacts.manifest import cue_weights_valid
 from clon.decode_check import MAX_IMAGE_PIXELS  # noqa: F401 (one pixel limit for every reader)
 from clon.errors import ClonError
 
@@ -63,7 +64,7 @@ class DetectorConfig:
                 raise ConfigError(f"weights {self.weights!r} is not one of {', '.join(WEIGHT_MODES)} or a (w_sem, w_app, w_geo) triple")
         else:
             w = tuple(float(v) for v in self.weights)
-            if len(w) != 3 or any(v < 0 or not math.isfinite(v) for v in w) or sum(w) <= 0:
+            if not cue_weights_valid(w):
                 raise ConfigError(f"weights must be 3 non-negative numbers with a positive sum, got {self.weights}")
             self.weights = w
         if self.app_no_patch not in APP_NO_PATCH_MODES:

@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from clon.artifacts.manifest import DescriptorPreprocessing
+from clon.errors import ClonError
 from clon.runtime.preprocess import cnos_crop, descriptor_prep_from_graph, prepare_crops
 
 DEFAULT_BATCH = 16  # crops per ORT call: bounds memory for ViT-L (~1 GB activations at 16)
@@ -49,8 +50,6 @@ class DescriptorExtractor:
         self.dim = dim
         self.prep = prep if prep is not None else descriptor_prep_from_graph(session)
         if self.prep.size % self.prep.patch:
-            from clon.errors import ClonError
-
             raise ClonError(f"dinov3 preprocessing: crop size {self.prep.size} is not a multiple of patch {self.prep.patch}")
         self.batch_size = max(1, int(batch_size))
         inputs = [i.name for i in session.get_inputs()]
@@ -58,8 +57,6 @@ class DescriptorExtractor:
         self.input_name = "pixel_values" if "pixel_values" in inputs else inputs[0]
         for need in ("cls_token", "patch_tokens"):
             if need not in outputs:
-                from clon.errors import ClonError
-
                 raise ClonError(f"dinov3 graph: expected output {need!r}, graph has {outputs}")
         self.last_timings: dict[str, float] = {}
 
@@ -83,8 +80,6 @@ class DescriptorExtractor:
             d = d if isinstance(d, int) else 0
             return np.zeros((0, d), np.float32), np.zeros((0, self.prep.grid**2, d), np.float32)
         patches = np.concatenate(patch_out)
-        from clon.errors import ClonError
-
         if patches.shape[1] != self.prep.grid**2:
             raise ClonError(f"descriptor graph: patch_tokens has {patches.shape[1]} patches, expected {self.prep.grid**2} "
                             f"for {self.prep.size}/{self.prep.patch}")

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clon.artifacts.bop_results import mask_to_rle, rle_to_mask
+from clon.artifacts.bop_results import mask_to_rle, rle_string_counts, rle_to_mask
 from clon.display import printable
 from clon.errors import ClonError
 
@@ -222,8 +222,6 @@ def _number(v) -> bool:
 
 
 def _check_rle(seg, hw: tuple[int, int], bad) -> dict:
-    from clon.artifacts.bop_results import rle_string_counts
-
     if not isinstance(seg, dict) or list(seg.get("size", [])) != [hw[0], hw[1]]:
         raise bad(f"'segmentation' must be RLE {{counts, size}} of the image size {[hw[0], hw[1]]}, got "
                   f"size {seg.get('size') if isinstance(seg, dict) else type(seg).__name__}")

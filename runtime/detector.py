@@ -16,10 +16,11 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from clon.artifacts.bundle import read_bundle
 from clon.artifacts.manifest import GENERIC_OBJECT_ID, Manifest, PromptEntry
 from clon.errors import ClonError
 from clon.runtime import scoring, threshold_calibration
@@ -28,7 +29,8 @@ from clon.runtime.detections import TIMING_KEYS, Detections
 from clon.runtime.config import PROMPT_SETS, ConfigError, DetectorConfig  # noqa: F401 (DetectorConfig, ConfigError: public here too)
 from clon.runtime.inputs import InputError, check_depth, check_K, check_rgb
 from clon.runtime.nms import mask_nms
-from clon.runtime.proposals import Proposals
+from clon.runtime.proposals import Proposals, Sam3Proposer
+from clon.runtime.text_encoder import TextEncoder
 
 def select_prompts(prompts: Sequence[PromptEntry], prompt_set: str) -> np.ndarray:
     """Indices of the bundle prompts used by an ablation setting.
@@ -182,8 +184,6 @@ class Detector:
     def from_bundle(cls, path, config: DetectorConfig | None = None, session_options=None,
                     proposal_source: Callable[[np.ndarray], Proposals] | None = None, cache_dir=None) -> "Detector":
         """Open a bundle file (or an already-read ``Bundle``) and build its sessions."""
-        from clon.artifacts.bundle import read_bundle
-
         bundle = read_bundle(path, cache_dir=cache_dir) if isinstance(path, (str, Path)) else path
         descriptor = DescriptorExtractor.from_bundle(bundle, session_options)
         proposer = None
@@ -191,8 +191,6 @@ class Detector:
             if not bundle.manifest.has_sam3:
                 raise ConfigError(f"{bundle.path}: bundle has no SAM 3 graphs; "
                                   "pass a proposal_source or export the bundle with SAM 3")
-            from clon.runtime.proposals import Sam3Proposer
-
             proposer = Sam3Proposer.from_bundle(bundle, session_options)
         return cls(bundle, descriptor, config, proposer, proposal_source, session_options)
 
@@ -230,8 +228,6 @@ class Detector:
         if self.proposer is None or not hasattr(self.proposer, "add_prompts"):
             raise ConfigError("add_prompt needs the bundle's SAM 3 proposer (not available with a proposal_source)")
         if self._text_encoder is None:
-            from clon.runtime.text_encoder import TextEncoder
-
             self._text_encoder = TextEncoder.from_bundle(self.bundle, self.session_options)
         features, mask = self._text_encoder.embed([text])
         ids = list(self.proposer.add_prompts(features, mask))
@@ -287,88 +283,120 @@ class Detector:
         return self.detect(rgb, depth_mm, K)
 
     def detect(self, rgb, depth_mm=None, K=None) -> Detections:
-        cfg = self.config
+        """The pipeline of paper Sec. 3.2: propose -> mask NMS -> describe -> score -> assemble."""
         t_start = time.perf_counter()
-        rgb = check_rgb(rgb, max_pixels=cfg.max_image_pixels)
-        hw = rgb.shape[:2]
-        if depth_mm is not None:
-            if K is None:
-                raise InputError("depth was given without camera intrinsics K (needed to back-project it)")
-            depth_mm = check_depth(depth_mm, hw)
-            K = check_K(K)
-        use_geo_img = depth_mm is not None
-        avail_img = np.array([True, True, use_geo_img])
-        w = np.asarray(self.weights, dtype=np.float64)
-        if not np.any(w[avail_img] > 0):
-            raise ConfigError(f"weights {tuple(self.weights)} put no weight on the cues available for this image "
-                              f"({'RGB-D' if use_geo_img else 'RGB only: no geometry'})")
+        rgb, depth_mm, K, available = self._checked_inputs(rgb, depth_mm, K)
         timings: dict[str, float] = {k: 0.0 for k in TIMING_KEYS}
         props = self._proposals(rgb, timings)
         counts = {"prompts": int(len(self.prompt_ids)) if self.proposer is not None else 0, "proposals": len(props)}
-
-        t0 = time.perf_counter()
-        props = props.select(mask_nms(props.masks, props.scores, cfg.tau_iou, min_area=cfg.min_mask_area))
-        masks = props.masks.unpack()  # bool only for the survivors
-        timings["nms"] = time.perf_counter() - t0
+        props, masks = self._nms(props, timings)
         counts["proposals_nms"] = len(props)
-
-        base = dict(prompt_texts=[p.text for p in self.prompts], weights=tuple(self.weights), random_weights=self.random_weights,
-                    source=self.source, calibration=dict(self.calibration) if self.calibration else None)
         if len(props) == 0:
             counts["detections"] = 0
             timings["total"] = time.perf_counter() - t_start
-            return Detections.empty(hw, timings=timings, counts=counts, **base)
-
-        boxes = mask_boxes(masks) if cfg.box_source == "mask" else np.asarray(props.boxes_xyxy, dtype=np.float32)
-        q_cls, q_patches, q_valid = self.descriptor.describe(rgb, masks, boxes)
+            return Detections.empty(rgb.shape[:2], timings=timings, counts=counts, **self._labels())
+        boxes = mask_boxes(masks) if self.config.box_source == "mask" else np.asarray(props.boxes_xyxy, dtype=np.float32)
+        query = self.descriptor.describe(rgb, masks, boxes)
         timings.update(self.descriptor.last_timings)
-
         t0 = time.perf_counter()
-        tb = self.templates
-        n = len(props)
+        cues = self._score(query, masks, boxes, depth_mm, K, rgb.shape[:2], available)
+        timings["scoring"] = time.perf_counter() - t0
+        dets = self._assemble(props, masks, boxes, cues, rgb.shape[:2], timings, counts)
+        timings["total"] = time.perf_counter() - t_start
+        return dets
+
+    def _checked_inputs(self, rgb, depth_mm, K):
+        """(rgb, depth_mm, K, cues available [sem, app, geo]) checked; refused when the weights put nothing
+        on the cues this image can give (no depth: no S_geo)."""
+        rgb = check_rgb(rgb, max_pixels=self.config.max_image_pixels)
+        if depth_mm is not None:
+            if K is None:
+                raise InputError("depth was given without camera intrinsics K (needed to back-project it)")
+            depth_mm = check_depth(depth_mm, rgb.shape[:2])
+            K = check_K(K)
+        available = np.array([True, True, depth_mm is not None])
+        if not np.any(np.asarray(self.weights, dtype=np.float64)[available] > 0):
+            raise ConfigError(f"weights {tuple(self.weights)} put no weight on the cues available for this image "
+                              f"({'RGB-D' if depth_mm is not None else 'RGB only: no geometry'})")
+        return rgb, depth_mm, K, available
+
+    def _nms(self, props: Proposals, timings: dict) -> tuple[Proposals, np.ndarray]:
+        """The proposals that survive mask-IoU NMS, and their masks unpacked (bool only for the survivors)."""
+        t0 = time.perf_counter()
+        props = props.select(mask_nms(props.masks, props.scores, self.config.tau_iou, min_area=self.config.min_mask_area))
+        masks = props.masks.unpack()
+        timings["nms"] = time.perf_counter() - t0
+        return props, masks
+
+    def _score(self, query, masks: np.ndarray, boxes: np.ndarray, depth_mm, K, hw, available: np.ndarray) -> "CueScores":
+        """S_sem, S_app, S_geo of every proposal against every object, fused with the object-set weights
+        renormalised over the cues each proposal has (paper Sec. 3.2); a cue of weight 0 is skipped unless
+        ``compute_all_cues``."""
+        cfg, tb = self.config, self.templates
+        q_cls, q_patches, q_valid = query
+        w = np.asarray(self.weights, dtype=np.float64)
         s_sem, best = scoring.semantic_scores(q_cls, tb.cls, cfg.top_k_sem)
-        avail = np.tile(avail_img, (n, 1))
+        avail = np.tile(available, (len(masks), 1))
         s_app = s_geo = None
         if w[1] > 0 or cfg.compute_all_cues:
             q_norm = scoring.l2_normalise(q_patches)
             s_app = scoring.appearance_scores(q_norm, q_valid, tb.patches, tb.patch_valid, best)
             if cfg.app_no_patch == "drop":
                 avail[:, 1] = q_valid.any(axis=1)  # no valid patch (tiny mask): no appearance evidence
-        if use_geo_img and (w[2] > 0 or cfg.compute_all_cues):
+        if available[2] and (w[2] > 0 or cfg.compute_all_cues):
             t_mm, ok = scoring.depth_centroids(masks, depth_mm, K)
             s_geo = scoring.geometric_scores(boxes, t_mm, ok, best, tb.R, tb.model_points_mm, K, hw)
             avail[:, 2] = ok
-        w_bar = scoring.renormalised_weights(self.weights, avail)
-        s_final = scoring.fuse(s_sem, s_app, s_geo, w_bar)
+        s_final = scoring.fuse(s_sem, s_app, s_geo, scoring.renormalised_weights(self.weights, avail))
         obj_idx, score, matched = scoring.assign(s_final, cfg.tau_match)
-        timings["scoring"] = time.perf_counter() - t0
+        return CueScores(s_sem, s_app, s_geo, avail, obj_idx, score, matched)
 
-        sel = np.flatnonzero(matched)
-        sel = sel[np.argsort(-score[sel], kind="stable")]
-        rows = np.arange(n)
+    def _labels(self) -> dict:
+        """What every Detections of this detector states about where it came from."""
+        return dict(prompt_texts=[p.text for p in self.prompts], weights=tuple(self.weights), random_weights=self.random_weights,
+                    source=self.source, calibration=dict(self.calibration) if self.calibration else None)
 
-        def cue(arr, j):
-            if arr is None:
-                return np.full(len(sel), np.nan, np.float32)
-            v = arr[rows, obj_idx][sel].astype(np.float32)
-            return np.where(avail[sel, j], v, np.nan).astype(np.float32)
-
+    def _assemble(self, props: Proposals, masks: np.ndarray, boxes: np.ndarray, cues: "CueScores", hw, timings: dict,
+                  counts: dict) -> Detections:
+        """The matched proposals, best first, with their object and per-cue scores (NaN: cue not available)."""
+        tb = self.templates
+        sel = np.flatnonzero(cues.matched)
+        sel = sel[np.argsort(-cues.score[sel], kind="stable")]
+        obj = cues.obj_idx[sel]
         counts["detections"] = int(len(sel))
-        dets = Detections(
+        return Detections(
             boxes_xyxy=boxes[sel].astype(np.float32),
             masks=masks[sel],
-            scores=score[sel].astype(np.float32),
-            object_ids=tb.obj_ids[obj_idx[sel]],
-            object_names=[tb.names[i] for i in obj_idx[sel]],
-            s_sem=cue(s_sem, 0),
-            s_app=cue(s_app, 1),
-            s_geo=cue(s_geo, 2),
+            scores=cues.score[sel].astype(np.float32),
+            object_ids=tb.obj_ids[obj],
+            object_names=[tb.names[i] for i in obj],
+            s_sem=cues.of_match(cues.s_sem, 0, sel),
+            s_app=cues.of_match(cues.s_app, 1, sel),
+            s_geo=cues.of_match(cues.s_geo, 2, sel),
             proposal_scores=np.asarray(props.scores, np.float32)[sel],
             prompt_ids=np.asarray(props.prompt_ids, np.int32)[sel],
             timings=timings,
             counts=counts,
             image_hw=hw,
-            **base,
+            **self._labels(),
         )
-        timings["total"] = time.perf_counter() - t_start
-        return dets
+
+
+class CueScores(NamedTuple):
+    """Per proposal x object cue scores (None: cue not computed), which cues each proposal has, and the
+    fused assignment (best object, its score, whether it passes tau_match)."""
+
+    s_sem: np.ndarray
+    s_app: np.ndarray | None
+    s_geo: np.ndarray | None
+    available: np.ndarray  # [N, 3] bool
+    obj_idx: np.ndarray
+    score: np.ndarray
+    matched: np.ndarray
+
+    def of_match(self, arr, cue: int, sel: np.ndarray) -> np.ndarray:
+        """One cue's score of each selected proposal for its assigned object; NaN where not available."""
+        if arr is None:
+            return np.full(len(sel), np.nan, np.float32)
+        v = arr[np.arange(len(self.obj_idx)), self.obj_idx][sel].astype(np.float32)
+        return np.where(self.available[sel, cue], v, np.nan).astype(np.float32)

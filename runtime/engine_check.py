@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from clon.runtime.config import SAM3_SCORE_THRESHOLD
+from clon.runtime.preprocess import preprocess
 from clon.runtime.threshold_calibration import calibrated_threshold
 from clon.runtime.proposals import query_scores
 from clon.runtime.sessions import SessionOptions, bundle_session
@@ -66,11 +68,9 @@ def kept_check(ref_scores: np.ndarray, scores: np.ndarray, threshold: float) -> 
     return {**k, "ok": bool(done) and all(c["ok"] for c in done)}
 
 
-def check_engine(bundle, options: SessionOptions, threshold: float = 0.5, prompts: int = 4, crops: int = 4,
+def check_engine(bundle, options: SessionOptions, threshold: float = SAM3_SCORE_THRESHOLD, prompts: int = 4, crops: int = 4,
                  seed: int = 0) -> dict:
     """Per-graph agreement of ``options`` with onnxruntime fp32 (same threads) on one synthetic frame."""
-    from clon.runtime.preprocess import preprocess
-
     rng = np.random.default_rng(seed)
     ref_options = SessionOptions(threads=options.threads)
     m = bundle.manifest

@@ -22,8 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.decode_check import (decode_checked, image_file_size, image_header, max_encoded_bytes,  # noqa: F401 (re-exported)
-                               read_encoded, read_npy)
+from clon.decode_check import IMAGE_EXTS, decode_checked, image_file_size, image_header, read_encoded, read_npy
 from clon.errors import ClonError
 from clon.runtime.config import MAX_IMAGE_PIXELS
 
@@ -31,7 +30,6 @@ MIN_IMAGE_SIDE = 16
 # A depth map in millimetres of a table-top / bin scene has a median of 200 - 5000; a median below this
 # is almost surely metres passed as millimetres (the detector would then be off by 1000x).
 MIN_PLAUSIBLE_MEDIAN_DEPTH_MM = 20.0
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 
 
 class InputError(ClonError):

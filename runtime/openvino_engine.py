@@ -10,6 +10,7 @@ where the CPU reports BF16 among its OPTIMIZATION_CAPABILITIES and in f32 elsewh
 
 from __future__ import annotations
 
+import mmap
 import os
 from pathlib import Path
 
@@ -17,7 +18,8 @@ import numpy as np
 
 from clon.errors import ClonError
 from clon.runtime.config import COMPUTE_CHOICES
-from clon.runtime.sessions import ModelMeta, NodeArg, SessionLike
+from clon.runtime.onnx_proto import fields
+from clon.runtime.session_types import ModelMeta, NodeArg, SessionLike
 
 _OV_TYPES = {"f32": "tensor(float)", "f16": "tensor(float16)", "i64": "tensor(int64)", "i32": "tensor(int32)",
              "boolean": "tensor(bool)", "u8": "tensor(uint8)"}
@@ -56,53 +58,16 @@ def resolve_compute(compute: str) -> str:
     return "f32"
 
 
-def _varint(buf, i: int) -> tuple[int, int]:
-    shift = value = 0
-    while True:
-        if i >= len(buf) or shift > 63:
-            raise EngineError("ONNX file: truncated or malformed varint")
-        b = buf[i]
-        value |= (b & 0x7F) << shift
-        i += 1
-        if b < 0x80:
-            return value, i
-        shift += 7
-
-
-def _fields(buf, start: int, end: int):
-    """(field number, wire type, value) of the protobuf message in ``buf[start:end]``: an int for varint and
-    fixed fields, the (start, end) span for length-delimited ones (nothing is copied)."""
-    i = start
-    while i < end:
-        key, i = _varint(buf, i)
-        field, wire = key >> 3, key & 7
-        if wire == 0:
-            value, i = _varint(buf, i)
-        elif wire in (1, 5):
-            n = 8 if wire == 1 else 4
-            value, i = int.from_bytes(buf[i : i + n], "little"), i + n
-        elif wire == 2:
-            n, i = _varint(buf, i)
-            value, i = (i, i + n), i + n
-        else:
-            raise EngineError(f"ONNX file: unsupported protobuf wire type {wire}")
-        if i > end:
-            raise EngineError("ONNX file: truncated field")
-        yield field, wire, value
-
-
 def onnx_metadata(path: Path) -> dict[str, str]:
     """``ModelProto.metadata_props`` (field 14: key 1, value 2) without the onnx package (an offline
     dependency) and without decoding the graph: OpenVINO does not keep them."""
-    import mmap
-
     if Path(path).stat().st_size == 0:
         raise EngineError(f"{path}: empty ONNX file")
     with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
         out = {}
-        for field, wire, span in _fields(buf, 0, len(buf)):
+        for field, wire, span in fields(buf, 0, len(buf), EngineError):
             if field == 14 and wire == 2:
-                entry = {k: buf[v[0] : v[1]].decode("utf-8", "replace") for k, w, v in _fields(buf, *span) if w == 2 and k in (1, 2)}
+                entry = {k: buf[v[0] : v[1]].decode("utf-8", "replace") for k, w, v in fields(buf, *span, EngineError) if w == 2 and k in (1, 2)}
                 out[entry.get(1, "")] = entry.get(2, "")
         return out
 

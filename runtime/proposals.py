@@ -9,9 +9,10 @@ import numpy as np
 
 from clon.artifacts.manifest import GRAPH_SIGNATURES, SAM3_RUNTIME_GRAPHS, TEXT_LEN, Sam3Preprocessing
 from clon.errors import ClonError
-from clon.runtime.config import DEFAULT_CHUNK
+from clon.runtime.config import DEFAULT_CHUNK, SAM3_SCORE_THRESHOLD
 from clon.runtime.inputs import check_rgb
 from clon.runtime.masks import PackedMasks
+from clon.runtime.preprocess import preprocess
 
 
 @dataclass
@@ -150,8 +151,6 @@ class Sam3Proposer:
     def score_matrix(self, rgb: np.ndarray, prompt_ids=None, chunk_size: int = DEFAULT_CHUNK) -> np.ndarray:
         """Every query's score [P,Q] for ``prompt_ids`` on ``rgb`` (no mask head): what threshold
         calibration (runtime/threshold_calibration.py) ranks. ``rgb`` must already have passed ``check_rgb``."""
-        from clon.runtime.preprocess import preprocess
-
         ids = self._check_ids(prompt_ids)
         feats = self.encode_image(preprocess(rgb, self.prep))
         step = max(1, int(chunk_size))
@@ -166,14 +165,12 @@ class Sam3Proposer:
             raise ProposerError(f"prompt ids {bad[:5].tolist()} out of range: the proposer has {self.num_prompts} prompts")
         return ids
 
-    def propose(self, rgb: np.ndarray, prompt_ids=None, chunk_size: int = DEFAULT_CHUNK, score_threshold: float = 0.5, *,
+    def propose(self, rgb: np.ndarray, prompt_ids=None, chunk_size: int = DEFAULT_CHUNK, score_threshold: float = SAM3_SCORE_THRESHOLD, *,
                 checked: bool = False):
         """rgb uint8 [H,W,3] -> (Proposals pooled over prompts, timings {stage: seconds}).
 
         The image goes through ``clon.runtime.inputs.check_rgb`` unless ``checked`` says the caller already
         did (the detector validates each image once)."""
-        from clon.runtime.preprocess import preprocess
-
         if not checked:
             rgb = check_rgb(rgb)
         ids = self._check_ids(prompt_ids)

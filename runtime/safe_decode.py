@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from clon import decode_check as _dc
-from clon.decode_check import MAX_BITS, MAX_CHANNELS, ImageHeader  # noqa: F401 (this module's API)
+from clon.decode_check import ImageHeader
 from clon.runtime.inputs import InputError
 
 

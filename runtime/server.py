@@ -561,214 +561,210 @@ def _health(detector) -> dict:
     }
 
 
-def make_handler(detector, max_body_bytes: int = MAX_BODY_BYTES, log=None, limits: ServerLimits | None = None):
-    limits = limits or ServerLimits(max_body_bytes=max_body_bytes, body_budget_bytes=max(2 * max_body_bytes, max_body_bytes))
-    lock = threading.Lock()  # one set of ORT sessions
-    slots = threading.BoundedSemaphore(limits.decode_slots)
-    max_pixels = int(detector.config.max_image_pixels)
-    say = log or (lambda m: print(m, file=sys.stderr))
+class DetectionHandler(BaseHTTPRequestHandler):
+    """One connection's requests (``GET /health``, ``POST /detect``), each bounded in time and bytes. What
+    every connection shares (the detector, its lock, the decode slots, the limits, the log) is the
+    server's, read through ``self.server`` as ``http.server`` hands it to every handler."""
 
-    class Handler(BaseHTTPRequestHandler):
-        server_version = "clon-serve/1"
-        protocol_version = "HTTP/1.1"
-        default_request_version = "HTTP/1.0"  # errors on a version-less line still get a status line
-        timeout = limits.request_timeout  # socket timeout per recv (StreamRequestHandler.setup)
+    server_version = "clon-serve/1"
+    protocol_version = "HTTP/1.1"
+    default_request_version = "HTTP/1.0"  # errors on a version-less line still get a status line
 
-        def setup(self):
-            super().setup()
-            self.table: ConnectionTable = self.server.table
-            self.conn, head = self.server.conn_of[self.request]
-            self.rfile.close()  # replaced by a reader that enforces the request deadline
-            self.reader = DeadlineIO(self.connection, self.conn, self.table, limits, head)
-            self.rfile = BufferedReader(self.reader)
-            self.linger, self.answered = False, 0
+    def setup(self):
+        self.limits: ServerLimits = self.server.limits
+        self.timeout = self.limits.request_timeout  # socket timeout per recv (StreamRequestHandler.setup)
+        super().setup()
+        self.table: ConnectionTable = self.server.table
+        self.conn, head = self.server.conn_of[self.request]
+        self.rfile.close()  # replaced by a reader that enforces the request deadline
+        self.reader = DeadlineIO(self.connection, self.conn, self.table, self.limits, head)
+        self.rfile = BufferedReader(self.reader)
+        self.linger, self.answered = False, 0
 
-        def finish(self):
-            super().finish()
-            if self.linger:
-                linger_close(self.connection)
+    def finish(self):
+        super().finish()
+        if self.linger:
+            linger_close(self.connection)
 
-        def log_message(self, fmt, *args):  # one line per request on the given log
-            if log is not None:
-                log(f"{self.address_string()} {fmt % args}")
+    def log_message(self, fmt, *args):  # one line per request on the given log
+        if self.server.log is not None:
+            self.server.log(f"{self.address_string()} {fmt % args}")
 
-        # ------------------------------------------------------------------ one request, bounded
+    # ------------------------------------------------------------------ one request, bounded
 
-        def handle_one_request(self):
-            if self.answered:  # keep-alive: wait for the next request's first byte (the first one's came with the connection)
-                self.table.enter(self.conn, IDLE)
-                self.reader.deadline = time.monotonic() + limits.first_byte_s
-            else:
-                self.reader.deadline = time.monotonic() + limits.request_timeout
-            self.command, self.request_version = None, self.default_request_version
-            try:
-                self.raw_requestline = self.rfile.readline(65537)
-                if self.conn.phase == IDLE and self.raw_requestline:  # pipelined: already buffered
-                    self.reader.first_byte()
-                if len(self.raw_requestline) > 65536:
-                    self.requestline, self.command = "", ""
-                    return self.send_error(HTTPStatus.REQUEST_URI_TOO_LONG)
-                if not self.raw_requestline:
-                    self.close_connection = True
-                    return
-                if not self.parse_request():
-                    return
-                self.table.enter(self.conn, BUSY)
-                getattr(self, "do_" + self.command, self._not_allowed)()
-                self.wfile.flush()
-            except TimeoutError:
-                idle = self.conn.phase == IDLE
-                limit = limits.first_byte_s if idle else limits.request_timeout
-                say(f"clon serve: {self.address_string()}: client too slow or idle for {limit:g} s ({self.conn.phase}); connection closed")
-                self._timed_out()
-            except Displaced as exc:
-                say(f"clon serve: {self.address_string()}: {self.conn.phase} connection closed: {exc}")
-                self._displaced(str(exc))
-            except DISCONNECTS as exc:
-                say(f"clon serve: {self.address_string()}: client disconnected ({type(exc).__name__})")
+    def handle_one_request(self):
+        if self.answered:  # keep-alive: wait for the next request's first byte (the first one's came with the connection)
+            self.table.enter(self.conn, IDLE)
+            self.reader.deadline = time.monotonic() + self.limits.first_byte_s
+        else:
+            self.reader.deadline = time.monotonic() + self.limits.request_timeout
+        self.command, self.request_version = None, self.default_request_version
+        try:
+            self.raw_requestline = self.rfile.readline(65537)
+            if self.conn.phase == IDLE and self.raw_requestline:  # pipelined: already buffered
+                self.reader.first_byte()
+            if len(self.raw_requestline) > 65536:
+                self.requestline, self.command = "", ""
+                return self.send_error(HTTPStatus.REQUEST_URI_TOO_LONG)
+            if not self.raw_requestline:
                 self.close_connection = True
-            finally:
-                self.reader.deadline = None
-                self.answered += 1
-
-        def _displaced(self, why: str) -> None:
-            self.close_connection = True
-            if self.conn.phase != IDLE:  # a request was under way: tell the client (best effort)
-                try:
-                    self._error(503, f"server busy: connection closed because {why}; retry later", {"Retry-After": "1"})
-                except (OSError, ValueError):
-                    pass
-
-        def _timed_out(self) -> None:
-            self.close_connection = True
-            if self.command:  # a request was under way: tell the client (best effort)
-                try:
-                    self._error(408, f"request not received within {limits.request_timeout:g} s (+ body at {limits.body_min_rate:g} B/s)")
-                except (OSError, ValueError):
-                    pass
-
-        # ------------------------------------------------------------------ JSON answers
-
-        def _send(self, status: int, obj: dict, headers: dict | None = None) -> None:
-            data = json.dumps(obj).encode()
-            self.connection.settimeout(limits.request_timeout)  # sendall: whole-call timeout
-            self.send_response(status)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(data)))
-            for k, v in (headers or {}).items():
-                self.send_header(k, v)
-            if self.close_connection:
-                self.send_header("Connection", "close")
-            self.end_headers()
-            if self.command != "HEAD":  # RFC 9110 9.3.2: no content in a HEAD answer
-                self.wfile.write(data)
-
-        def _error(self, status: int, message: str, headers: dict | None = None) -> None:
-            self.close_connection = self.linger = True  # the body may be unread: never reuse the connection
-            self._send(status, {"error": message, "status": status}, headers)
-
-        def send_error(self, code, message=None, explain=None):  # the stdlib's parse errors, as JSON
-            code = int(code)
-            short = self.responses.get(code, ("error", ""))[0]
-            self.log_error("code %d, message %s", code, message or short)
-            self._error(code, f"{short}: {message}" if message else short)
-
-        def _not_allowed(self) -> None:
-            path = urlparse(self.path).path
-            if path not in ENDPOINTS:
-                return self._error(404, f"no endpoint {path} (endpoints: GET /health, POST /detect)")
-            self._error(405, f"{self.command} {path} is not allowed; use {ENDPOINTS[path]} {path}", {"Allow": ENDPOINTS[path]})
-
-        # ------------------------------------------------------------------ endpoints
-
-        def do_GET(self):
-            path = urlparse(self.path).path
-            if self.headers.get("Content-Length", "0").strip() != "0" or self.headers.get("Transfer-Encoding"):
-                self.close_connection = True  # a body we will not read
-            if path == "/health":
-                self._send(200, _health(detector))
-            else:
-                self._not_allowed()
-
-        def do_POST(self):
-            url = urlparse(self.path)
-            try:
-                if url.path != "/detect":
-                    self._not_allowed()
-                    return
-                n = _content_length(self.headers, limits)
-                ctype = _media_type(self.headers)
-                if ctype not in NPZ_TYPES and ctype not in IMAGE_TYPES:
-                    raise HttpError(415, f"Content-Type {ctype or '(none)'} not supported; use application/x-npz or {', '.join(IMAGE_TYPES[:2])}")
-                self._send(200, self._detect(n, ctype, parse_qs(url.query)))
-            except HttpError as exc:
-                self._error(exc.status, str(exc), exc.headers)
-            except ClonError as exc:
-                self._error(400, str(exc))
-            except (TimeoutError, Displaced, *DISCONNECTS):
-                raise
-            except MemoryError:
-                say("clon serve: out of memory while handling a request")
-                self._error(503, "server out of memory; retry later", {"Retry-After": "5"})
-            except Exception as exc:  # a bug: answer, log one line, keep serving
-                say(f"clon serve: internal error: {type(exc).__name__}: {exc}")
-                self._error(500, f"internal error: {type(exc).__name__}: {exc}")
-
-        def _detect(self, n: int, ctype: str, query: dict) -> dict:
-            try:
-                chunks = self._read_body(n)
-                if not slots.acquire(timeout=limits.queue_timeout):
-                    raise HttpError(503, f"server busy: {limits.decode_slots} requests decoding; retry later", {"Retry-After": "1"})
-            except BaseException:
-                self.table.refund(self.conn, self.conn.held)
-                raise
-            try:
-                try:  # joined under a decode slot: the transient second copy is bounded like a decoded frame
-                    body = b"".join(chunks)
-                    chunks.clear()
-                    rgb, depth, K = self._decode(body, ctype)
-                finally:
-                    chunks = body = None
-                    self.table.refund(self.conn, self.conn.held)
-                t0 = time.perf_counter()
-                with lock:
-                    dets = detector(rgb, depth_mm=depth, K=K)
-                del rgb, depth
-                out = dets.to_json(with_masks=query.get("masks", ["0"])[0] in ("1", "true", "yes"))
-            finally:
-                slots.release()
-            out["server_time"] = time.perf_counter() - t0
-            return out
-
-        def _read_body(self, n: int) -> list[bytes]:
-            """The body's bytes, charged to the budget as they arrive (a body declared but not sent holds
-            nothing). The client must average ``body_min_rate`` after a grace of ``request_timeout``;
-            time spent waiting for the budget is the server's, not counted against it."""
-            self.table.enter(self.conn, BODY)
-            start, chunks, got = time.monotonic(), [], 0
-            while got < n:
-                want = min(BODY_CHUNK, n - got)
-                t0 = time.monotonic()
-                self.table.charge(self.conn, want, t0 + limits.queue_timeout)
-                start += time.monotonic() - t0
-                self.reader.deadline = start + limits.request_timeout + got / limits.body_min_rate
-                data = self.rfile.read1(want)
-                self.table.refund(self.conn, want - len(data))
-                if not data:
-                    raise HttpError(400, f"request body ended after {got} of {n} bytes (Content-Length)")
-                chunks.append(data)
-                got += len(data)
-                self.conn.received = got
+                return
+            if not self.parse_request():
+                return
             self.table.enter(self.conn, BUSY)
-            return chunks
+            getattr(self, "do_" + self.command, self._not_allowed)()
+            self.wfile.flush()
+        except TimeoutError:
+            idle = self.conn.phase == IDLE
+            limit = self.limits.first_byte_s if idle else self.limits.request_timeout
+            self.server.say(f"clon serve: {self.address_string()}: client too slow or idle for {limit:g} s ({self.conn.phase}); connection closed")
+            self._timed_out()
+        except Displaced as exc:
+            self.server.say(f"clon serve: {self.address_string()}: {self.conn.phase} connection closed: {exc}")
+            self._displaced(str(exc))
+        except DISCONNECTS as exc:
+            self.server.say(f"clon serve: {self.address_string()}: client disconnected ({type(exc).__name__})")
+            self.close_connection = True
+        finally:
+            self.reader.deadline = None
+            self.answered += 1
 
-        @staticmethod
-        def _decode(body: bytes, ctype: str):
-            if ctype in NPZ_TYPES:
-                return parse_npz(body, max_pixels)
-            return decode_image_bytes(body, "request image", max_pixels), None, None
+    def _displaced(self, why: str) -> None:
+        self.close_connection = True
+        if self.conn.phase != IDLE:  # a request was under way: tell the client (best effort)
+            try:
+                self._error(503, f"server busy: connection closed because {why}; retry later", {"Retry-After": "1"})
+            except (OSError, ValueError):
+                pass
 
-    return Handler
+    def _timed_out(self) -> None:
+        self.close_connection = True
+        if self.command:  # a request was under way: tell the client (best effort)
+            try:
+                self._error(408, f"request not received within {self.limits.request_timeout:g} s (+ body at {self.limits.body_min_rate:g} B/s)")
+            except (OSError, ValueError):
+                pass
+
+    # ------------------------------------------------------------------ JSON answers
+
+    def _send(self, status: int, obj: dict, headers: dict | None = None) -> None:
+        data = json.dumps(obj).encode()
+        self.connection.settimeout(self.limits.request_timeout)  # sendall: whole-call timeout
+        self.send_response(status)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        for k, v in (headers or {}).items():
+            self.send_header(k, v)
+        if self.close_connection:
+            self.send_header("Connection", "close")
+        self.end_headers()
+        if self.command != "HEAD":  # RFC 9110 9.3.2: no content in a HEAD answer
+            self.wfile.write(data)
+
+    def _error(self, status: int, message: str, headers: dict | None = None) -> None:
+        self.close_connection = self.linger = True  # the body may be unread: never reuse the connection
+        self._send(status, {"error": message, "status": status}, headers)
+
+    def send_error(self, code, message=None, explain=None):  # the stdlib's parse errors, as JSON
+        code = int(code)
+        short = self.responses.get(code, ("error", ""))[0]
+        self.log_error("code %d, message %s", code, message or short)
+        self._error(code, f"{short}: {message}" if message else short)
+
+    def _not_allowed(self) -> None:
+        path = urlparse(self.path).path
+        if path not in ENDPOINTS:
+            return self._error(404, f"no endpoint {path} (endpoints: GET /health, POST /detect)")
+        self._error(405, f"{self.command} {path} is not allowed; use {ENDPOINTS[path]} {path}", {"Allow": ENDPOINTS[path]})
+
+    # ------------------------------------------------------------------ endpoints
+
+    def do_GET(self):
+        path = urlparse(self.path).path
+        if self.headers.get("Content-Length", "0").strip() != "0" or self.headers.get("Transfer-Encoding"):
+            self.close_connection = True  # a body we will not read
+        if path == "/health":
+            self._send(200, _health(self.server.detector))
+        else:
+            self._not_allowed()
+
+    def do_POST(self):
+        url = urlparse(self.path)
+        try:
+            if url.path != "/detect":
+                self._not_allowed()
+                return
+            n = _content_length(self.headers, self.limits)
+            ctype = _media_type(self.headers)
+            if ctype not in NPZ_TYPES and ctype not in IMAGE_TYPES:
+                raise HttpError(415, f"Content-Type {ctype or '(none)'} not supported; use application/x-npz or {', '.join(IMAGE_TYPES[:2])}")
+            self._send(200, self._detect(n, ctype, parse_qs(url.query)))
+        except HttpError as exc:
+            self._error(exc.status, str(exc), exc.headers)
+        except ClonError as exc:
+            self._error(400, str(exc))
+        except (TimeoutError, Displaced, *DISCONNECTS):
+            raise
+        except MemoryError:
+            self.server.say("clon serve: out of memory while handling a request")
+            self._error(503, "server out of memory; retry later", {"Retry-After": "5"})
+        except Exception as exc:  # a bug: answer, log one line, keep serving
+            self.server.say(f"clon serve: internal error: {type(exc).__name__}: {exc}")
+            self._error(500, f"internal error: {type(exc).__name__}: {exc}")
+
+    def _detect(self, n: int, ctype: str, query: dict) -> dict:
+        try:
+            chunks = self._read_body(n)
+            if not self.server.decode_slots.acquire(timeout=self.limits.queue_timeout):
+                raise HttpError(503, f"server busy: {self.limits.decode_slots} requests decoding; retry later", {"Retry-After": "1"})
+        except BaseException:
+            self.table.refund(self.conn, self.conn.held)
+            raise
+        try:
+            try:  # joined under a decode slot: the transient second copy is bounded like a decoded frame
+                body = b"".join(chunks)
+                chunks.clear()
+                rgb, depth, K = self._decode(body, ctype)
+            finally:
+                chunks = body = None
+                self.table.refund(self.conn, self.conn.held)
+            t0 = time.perf_counter()
+            with self.server.detector_lock:
+                dets = self.server.detector(rgb, depth_mm=depth, K=K)
+            del rgb, depth
+            out = dets.to_json(with_masks=query.get("masks", ["0"])[0] in ("1", "true", "yes"))
+        finally:
+            self.server.decode_slots.release()
+        out["server_time"] = time.perf_counter() - t0
+        return out
+
+    def _read_body(self, n: int) -> list[bytes]:
+        """The body's bytes, charged to the budget as they arrive (a body declared but not sent holds
+        nothing). The client must average ``body_min_rate`` after a grace of ``request_timeout``;
+        time spent waiting for the budget is the server's, not counted against it."""
+        self.table.enter(self.conn, BODY)
+        start, chunks, got = time.monotonic(), [], 0
+        while got < n:
+            want = min(BODY_CHUNK, n - got)
+            t0 = time.monotonic()
+            self.table.charge(self.conn, want, t0 + self.limits.queue_timeout)
+            start += time.monotonic() - t0
+            self.reader.deadline = start + self.limits.request_timeout + got / self.limits.body_min_rate
+            data = self.rfile.read1(want)
+            self.table.refund(self.conn, want - len(data))
+            if not data:
+                raise HttpError(400, f"request body ended after {got} of {n} bytes (Content-Length)")
+            chunks.append(data)
+            got += len(data)
+            self.conn.received = got
+        self.table.enter(self.conn, BUSY)
+        return chunks
+
+    def _decode(self, body: bytes, ctype: str):
+        max_pixels = int(self.server.detector.config.max_image_pixels)
+        if ctype in NPZ_TYPES:
+            return parse_npz(body, max_pixels)
+        return decode_image_bytes(body, "request image", max_pixels), None, None
 
 
 class DetectionHTTPServer(ThreadingHTTPServer):
@@ -778,8 +774,13 @@ class DetectionHTTPServer(ThreadingHTTPServer):
     daemon_threads = True
     request_queue_size = 128  # listen() backlog: bursts of clients are queued, not dropped
 
-    def __init__(self, address, handler, limits: ServerLimits, log=None):
-        super().__init__(address, handler)
+    def __init__(self, address, detector, limits: ServerLimits, log=None):
+        super().__init__(address, DetectionHandler)
+        self.detector = detector
+        self.detector_lock = threading.Lock()  # one set of ORT sessions
+        self.decode_slots = threading.BoundedSemaphore(limits.decode_slots)
+        self.limits = limits
+        self.log = log  # one line per request when given
         self.say = log or (lambda m: print(m, file=sys.stderr))
         self.table = ConnectionTable(limits)
         self.conn_of: dict[socket.socket, tuple[Conn, bytes]] = {}
@@ -835,6 +836,6 @@ def make_server(detector, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, ma
     """Bind (port 0 = any free port; read ``server.server_address``) without starting to serve."""
     limits = limits or ServerLimits(max_body_bytes=max_body_bytes, body_budget_bytes=2 * max_body_bytes)
     try:
-        return DetectionHTTPServer((host, port), make_handler(detector, limits.max_body_bytes, log, limits), limits, log)
+        return DetectionHTTPServer((host, port), detector, limits, log)
     except OSError as exc:
         raise ClonError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None

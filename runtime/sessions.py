@@ -15,6 +15,7 @@ import onnxruntime as ort
 from clon.artifacts.manifest import TEXT_LEN, BundleError
 from clon.errors import ClonError
 from clon.runtime.config import COMPUTE_CHOICES, ENGINES
+from clon.runtime.openvino_engine import EngineError, OpenVINOSession
 
 PROVIDER_ALIASES = {
     "cpu": "CPUExecutionProvider",
@@ -30,39 +31,6 @@ OPT_LEVELS = {
     "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
     "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
 }
-
-
-@dataclass(frozen=True)
-class NodeArg:
-    """What the runtime reads of ``onnxruntime.NodeArg`` (name, shape: ints or dim names/None, type string),
-    for sessions that are not onnxruntime's (OpenVINO, the benchmark's torch modules)."""
-
-    name: str
-    shape: list
-    type: str
-
-
-@dataclass(frozen=True)
-class ModelMeta:
-    custom_metadata_map: dict
-
-
-class SessionLike:
-    """The signature getters of ``onnxruntime.InferenceSession`` the runtime calls, over ``_inputs``,
-    ``_outputs`` (NodeArg lists) and ``_meta`` set by the subclass; it adds ``run`` and ``get_providers``."""
-
-    _inputs: list[NodeArg]
-    _outputs: list[NodeArg]
-    _meta: ModelMeta
-
-    def get_inputs(self) -> list[NodeArg]:
-        return list(self._inputs)
-
-    def get_outputs(self) -> list[NodeArg]:
-        return list(self._outputs)
-
-    def get_modelmeta(self) -> ModelMeta:
-        return self._meta
 
 
 class ProviderError(ClonError):
@@ -150,8 +118,6 @@ def make_session(model: str | os.PathLike | bytes, options: SessionOptions | Non
     if options.release_buffers:
         release_large_buffers()
     if options.engine == "openvino":
-        from clon.runtime.openvino_engine import EngineError, OpenVINOSession
-
         if isinstance(model, bytes):
             raise EngineError("engine 'openvino' runs graph files, not in-memory models")
         return OpenVINOSession(model, threads=options.threads, compute=options.compute)

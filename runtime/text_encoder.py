@@ -6,6 +6,7 @@ Used by ``pack_bundle`` to precompute every prompt and at run time to embed a ne
 from __future__ import annotations
 
 import contextlib
+import mmap
 import os
 import sys
 import tempfile
@@ -13,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.artifacts.manifest import TEXT_LEN, TOKENIZER_MEMBER
+from clon.artifacts.manifest import TEXT_LEN, TOKENIZER_MEMBER, BundleError
 from clon.display import printable
 from clon.errors import ClonError
+from clon.runtime.onnx_proto import fields, varint
 
 
 class TextInputError(ClonError):
@@ -127,16 +129,12 @@ _WEIGHT_PASSTHROUGH = {"Cast", "DequantizeLinear", "Identity"}  # ops between th
 
 
 def _strings(buf, span, want: int) -> list[str]:
-    from clon.runtime.openvino_engine import _fields
-
-    return [bytes(buf[v[0] : v[1]]).decode("utf-8", "replace") for k, w, v in _fields(buf, *span) if k == want and w == 2]
+    return [bytes(buf[v[0] : v[1]]).decode("utf-8", "replace") for k, w, v in fields(buf, *span, BundleError) if k == want and w == 2]
 
 
 def _tensor_name_dims(buf, span) -> tuple[str, list[int]]:
-    from clon.runtime.openvino_engine import _fields, _varint
-
     name, dims = "", []
-    for k, w, v in _fields(buf, *span):
+    for k, w, v in fields(buf, *span, BundleError):
         if k == 8 and w == 2:
             name = bytes(buf[v[0] : v[1]]).decode("utf-8", "replace")
         elif k == 1 and w == 0:
@@ -144,7 +142,7 @@ def _tensor_name_dims(buf, span) -> tuple[str, list[int]]:
         elif k == 1 and w == 2:  # packed repeated int64
             i = v[0]
             while i < v[1]:
-                d, i = _varint(buf, i)
+                d, i = varint(buf, i, BundleError)
                 dims.append(d)
     return name, dims
 
@@ -152,18 +150,14 @@ def _tensor_name_dims(buf, span) -> tuple[str, list[int]]:
 def _graph_nodes_and_tables(path: Path) -> tuple[list[tuple[str, list[str], list[str]]], dict[str, list[int]]]:
     """(op_type, inputs, outputs) of every node and the dims of every initializer of an ONNX file,
     without the onnx package (an offline dependency) and without reading any weight."""
-    import mmap
-
-    from clon.runtime.openvino_engine import _fields
-
     nodes, tables = [], {}
     if path.stat().st_size == 0:
         return nodes, tables
     with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
-        for k, w, graph in _fields(buf, 0, len(buf)):
+        for k, w, graph in fields(buf, 0, len(buf), BundleError):
             if k != 7 or w != 2:
                 continue
-            for field, wire, v in _fields(buf, *graph):
+            for field, wire, v in fields(buf, *graph, BundleError):
                 if field == 1 and wire == 2:
                     op = _strings(buf, v, 4)
                     nodes.append((op[0] if op else "", _strings(buf, v, 1), _strings(buf, v, 2)))

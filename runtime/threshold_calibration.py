@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clon.runtime.config import ConfigError
+from clon.runtime.config import SAM3_SCORE_THRESHOLD, ConfigError
 
 
 def calibrated_threshold(scores: np.ndarray, kept_per_prompt: float) -> float:
@@ -36,11 +36,11 @@ def calibration_record(scores: np.ndarray, kept_per_prompt: float) -> dict:
     thr = calibrated_threshold(scores, kept_per_prompt)
     return {"kept_per_prompt": float(kept_per_prompt), "threshold": thr, "prompts": int(scores.shape[0]),
             "queries_per_prompt": int(scores.shape[1]), "kept_on_first_image": int((scores > thr).sum()),
-            "above_0.5": int((scores > 0.5).sum())}
+            "above_0.5": int((scores > SAM3_SCORE_THRESHOLD).sum())}
 
 
 def describe(cal: dict) -> str:
     """One line for stderr / overlay banners."""
     return (f"calibrated SAM 3 score threshold {cal['threshold']:.4g} on the first image: keeps ~{cal['kept_per_prompt']:g} "
             f"queries per prompt ({cal['kept_on_first_image']} of {cal['prompts']}x{cal['queries_per_prompt']}; "
-            f"{cal['above_0.5']} pass the reference 0.5)")
+            f"{cal['above_0.5']} pass the reference {SAM3_SCORE_THRESHOLD:g})")

@@ -14,31 +14,8 @@ from pathlib import Path
 from clon.fileio import write_bytes_atomic, write_json_atomic
 from clon.benchmarks.eval import evaluation as ev
 from clon.benchmarks.eval import scaleout
+from clon.benchmarks.eval.studies import STUDIES
 
-# Table 4: prompt granularity (linguistic memory use)
-PROMPT_STUDY = [
-    ("only object", {"prompt_set": "generic"}),
-    ("object + color", {"prompt_set": "generic+colour"}),
-    ("object + top 1", {"prompt_set": "generic+top1"}),
-    ("object + top 1 + color", {"prompt_set": "generic+top1+colour"}),
-    ("full", {"prompt_set": "full"}),
-]
-# Table 3, rows 3-5: same LM proposals, different cue weights
-WEIGHT_STUDY = [
-    ("equal (1/3, 1/3, 1/3)", {"weights": "equal"}),
-    ("semantic only (1, 0, 0)", {"weights": "semantic"}),
-    ("calibrated (ours)", {"weights": "calibrated"}),
-]
-# Table 8: the paper's weight grid (semantic, appearance, geometric)
-TABLE8_GRID = (
-    [(1.0, 0.0, 0.0)]
-    + [(round(1 - a, 2), a, 0.0) for a in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)]
-    + [(round(1 - g, 2), 0.0, g) for g in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)]
-    + [(0.6, 0.2, 0.2), (0.7, 0.1, 0.2), (0.75, 0.05, 0.2), (0.5, 0.2, 0.3), (0.6, 0.1, 0.3), (0.65, 0.05, 0.3),
-       (0.1, 0.7, 0.2), (0.2, 0.7, 0.1), (0.25, 0.7, 0.05), (0.33, 0.33, 0.33)]
-)
-GRID_STUDY = [(f"({s:g}, {a:g}, {g:g})", {"weights": (s, a, g)}) for s, a, g in TABLE8_GRID]
-STUDIES = {"prompts": PROMPT_STUDY, "weights": WEIGHT_STUDY, "grid": GRID_STUDY}
 
 
 @dataclass
@@ -55,7 +32,7 @@ def slug(label: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-") or "setting"
 
 
-def run_ablation(spec: scaleout.RunSpec, settings, es: ev.EvalSet, work_root: str | Path, ray_address: str | None = None,
+def run_ablation(spec: scaleout.RunSpec, settings, eval_set: ev.EvalSet, work_root: str | Path, ray_address: str | None = None,
                  use_ray: bool = False, bbox_type: str = "amodal", progress: bool = True,
                  restart: bool = False) -> list[AblationRow]:
     """``restart`` discards every setting's stored results (see :func:`scaleout.claim_work`)."""
@@ -64,12 +41,12 @@ def run_ablation(spec: scaleout.RunSpec, settings, es: ev.EvalSet, work_root: st
         s = replace(spec, config={**spec.config, **overrides})
         work = Path(work_root) / slug(label)
         if use_ray:
-            recs = scaleout.run_ray(s, es.images, work, address=ray_address, progress=progress, restart=restart)
+            recs = scaleout.run_ray(s, eval_set.images, work, address=ray_address, progress=progress, restart=restart)
         else:
-            recs = scaleout.run_local(s, es.images, work, progress=progress, restart=restart)
+            recs = scaleout.run_local(s, eval_set.images, work, progress=progress, restart=restart)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # kept on the row; the CLI prints each as one line
-            rep = ev.evaluate(es, recs, method=slug(label), bbox_type=bbox_type)
+            rep = ev.evaluate(eval_set, recs, method=slug(label), bbox_type=bbox_type)
         rows.append(AblationRow(label, {k: (list(v) if isinstance(v, tuple) else v) for k, v in overrides.items()},
                                 rep.bbox.ap, rep.segm.ap, rep.bbox.n_dets, list(rep.warnings)))
     return rows

@@ -9,12 +9,15 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+import warnings
 from pathlib import Path
 
 from clon import cli_args
+from clon.errors import ClonError
+from clon.benchmarks.eval.studies import STUDIES
+from clon.fileio import check_output_dir
 from clon.runtime.config import PROMPT_SETS, WEIGHT_MODES
 
-STUDIES = ("prompts", "weights", "grid")
 MAX_WORKERS = 4096  # Ray actors of a remote cluster; each holds a bundle's sessions
 
 
@@ -43,7 +46,7 @@ def register(sub) -> None:
         "'weights' (equal / semantic / calibrated, Table 3) or 'grid' (the paper's weight grid, Table 8).",
     )
     _common_run_args(p)
-    p.add_argument("--study", choices=STUDIES, required=True)
+    p.add_argument("--study", choices=tuple(STUDIES), required=True)
     p.set_defaults(func=cmd_ablate)
 
 
@@ -79,8 +82,6 @@ def _dataset_tag(name: str) -> str:
 def _check_workers(args) -> None:
     """A local Ray cluster starts one process per actor on this machine: the thread bound applies to them too."""
     if args.ray == "local" and args.workers is not None and args.workers > cli_args.max_threads():
-        from clon.errors import ClonError
-
         raise ClonError(f"--workers {args.workers}: a local Ray cluster runs at most {cli_args.max_threads()} actors "
                         f"({cli_args.THREADS_PER_CORE} x the {cli_args.cores()} cores; each holds a bundle's sessions)")
 
@@ -89,7 +90,6 @@ def _setup(args):
     from clon.artifacts import bop_dataset
     from clon.benchmarks.eval import evaluation as ev
     from clon.benchmarks.eval.scaleout import RunSpec
-    from clon.fileio import check_output_dir
 
     check_output_dir(args.out, "--out")
     _check_workers(args)
@@ -117,7 +117,6 @@ def _run(spec, es, work: Path, args):
 def cmd_eval(args) -> int:
     from clon.artifacts import bop_results
     from clon.benchmarks.eval import evaluation as ev
-    from clon.errors import ClonError
 
     ds, es, spec = _setup(args)
     out = Path(args.out)
@@ -143,7 +142,6 @@ def cmd_eval(args) -> int:
         meta = ev.write_results_labels(res_path, labels["random_weights"], labels["oracle"], str(args.bundle),
                                        len(es.images), len(records), spec.config, labels["calibration"])
         print(f"results: {res_path} ({len(records)} detections; labels: {meta})")
-    import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # shown below, once, without a stack location
@@ -177,7 +175,6 @@ def calibration_config(args) -> dict:
 
 def cmd_ablate(args) -> int:
     from clon.benchmarks.eval import ablation
-    from clon.errors import ClonError
 
     if not args.bundle:
         raise ClonError("clon ablate: --bundle BUNDLE.clon is required")
@@ -186,7 +183,7 @@ def cmd_ablate(args) -> int:
     out = Path(args.out)
     from clon.benchmarks.eval import evaluation as ev
 
-    rows = ablation.run_ablation(spec, ablation.STUDIES[args.study], es, out / f"ablate_{args.study}",
+    rows = ablation.run_ablation(spec, STUDIES[args.study], es, out / f"ablate_{args.study}",
                                  ray_address=None if args.ray in (None, "local") else args.ray, use_ray=bool(args.ray),
                                  progress=not args.quiet, restart=args.restart)
     for r in rows:

@@ -26,9 +26,11 @@ from typing import Sequence
 
 import numpy as np
 
-from clon.fileio import write_bytes_atomic, write_json_atomic
+from clon.fileio import loads_json_strict, write_bytes_atomic, write_json_atomic
 from clon.artifacts import bop_dataset, bop_results
+from clon.artifacts.bundle import read_bundle
 from clon.errors import ClonError
+from clon.runtime.cli import meta_path
 
 IOU_THRS = np.linspace(0.5, 0.95, 10)
 N_VISIB_BINS = 10
@@ -41,7 +43,7 @@ class EvalError(ClonError):
 
 # Where a result came from, said in every output (JSON "labels", markdown, PNG title) when it applies.
 RANDOM_WEIGHTS_LABEL = "random weights: the detections mean nothing (the data path and timings are real)"
-ORACLE_LABEL = "oracle proposals: rendered GT masks + distractors replace SAM 3 (a pipeline check, not a result)"
+ORACLE_PROPOSALS_LABEL = "oracle proposals: rendered GT masks + distractors replace SAM 3 (a pipeline check, not a result)"
 
 
 UNKNOWN_SOURCE_LABEL = ("source unknown: the results file has no .meta.json sidecar (`clon detect --out` writes one), "
@@ -50,7 +52,7 @@ UNKNOWN_SOURCE_LABEL = ("source unknown: the results file has no .meta.json side
 
 def source_labels(random_weights: bool | None = None, oracle: bool = False) -> list[str]:
     """The labels an evaluation output carries: random weights and/or oracle proposals, when they apply."""
-    return ([ORACLE_LABEL] if oracle else []) + ([RANDOM_WEIGHTS_LABEL] if random_weights else [])
+    return ([ORACLE_PROPOSALS_LABEL] if oracle else []) + ([RANDOM_WEIGHTS_LABEL] if random_weights else [])
 
 
 def calibration_label(calibration: dict | None) -> list[str]:
@@ -69,9 +71,6 @@ def read_results_labels(results: str | Path, n_records: int | None = None) -> di
     warnings}. A BOP results file is a bare list, so the sidecar is the only place these labels can
     live. Without one, ``random_weights`` is None (not known) and a warning says so; a malformed one is
     an ``EvalError`` naming the field."""
-    from clon.fileio import loads_json_strict
-    from clon.runtime.cli import meta_path
-
     path = meta_path(Path(results))
     if not path.is_file():
         return {"random_weights": None, "oracle": False, "calibration": None, "sidecar": None,
@@ -105,7 +104,6 @@ def bundle_random_weights(path: str | Path | None) -> bool | None:
     """Whether the bundle at ``path`` holds random-weight models (None when no bundle is given)."""
     if not path:
         return None
-    from clon.artifacts.bundle import read_bundle
 
     return bool(read_bundle(path).random_weights)
 
@@ -115,8 +113,6 @@ def write_results_labels(results: str | Path, random_weights: bool | None, oracl
                          calibration: dict | None = None) -> Path:
     """The sidecar of a results file ``clon eval`` wrote itself, in ``clon detect``'s format, so an
     ``eval --results`` of it later is labelled as this run was."""
-    from clon.runtime.cli import meta_path
-
     return write_json_atomic(meta_path(Path(results)), {
         "results": Path(results).name, "random_weights": random_weights,
         "source": "oracle proposals (benchmarks/eval/oracle.py)" if oracle else "sam3", "bundle": bundle,
@@ -224,19 +220,19 @@ class EvalReport:
 # ----------------------------------------------------------------------------------------------------
 
 
-def load_eval_set(ds: bop_dataset.BopDataset, targets: str = "bop19", images: Sequence[tuple[int, int]] | None = None) -> EvalSet:
+def load_eval_set(dataset: bop_dataset.BopDataset, targets: str = "bop19", images: Sequence[tuple[int, int]] | None = None) -> EvalSet:
     """Read the GT of the target images (``images`` overrides the targets file)."""
-    sel = sorted(set(images)) if images is not None else ds.target_images(targets)
+    sel = sorted(set(images)) if images is not None else dataset.target_images(targets)
     if not sel:
-        raise EvalError(f"{ds.targets_path(targets)}: selects no images")
+        raise EvalError(f"{dataset.targets_path(targets)}: selects no images")
     gts: list[GtEntry] = []
     sizes = {}
     for scene_id, im_id in sel:
-        insts = ds.gt(scene_id, im_id)
+        insts = dataset.gt(scene_id, im_id)
         h = w = None
         for gi, g in enumerate(insts):
-            p = ds.mask_path(scene_id, im_id, gi, visib=True)
-            m = ds.load_mask(scene_id, im_id, gi, visib=True)
+            p = dataset.mask_path(scene_id, im_id, gi, visib=True)
+            m = dataset.load_mask(scene_id, im_id, gi, visib=True)
             h, w = m.shape
             area = int(m.sum())
             if area < 1:  # BOP's COCO GT drops instances with no visible pixel
@@ -248,14 +244,14 @@ def load_eval_set(ds: bop_dataset.BopDataset, targets: str = "bop19", images: Se
                         bop_results.mask_to_rle(m), area, float(g.visib_fract))
             )
         if h is None:
-            cam = ds.camera()
+            cam = dataset.camera()
             h, w = int(cam["height"]), int(cam["width"])
         sizes[(scene_id, im_id)] = (int(h), int(w))
     try:
-        obj_ids = sorted(ds.models_info())
+        obj_ids = sorted(dataset.models_info())
     except bop_dataset.BopFormatError:
         obj_ids = sorted({g.obj_id for g in gts})
-    return EvalSet(images=list(sel), sizes=sizes, gts=gts, obj_ids=obj_ids, name=ds.name)
+    return EvalSet(images=list(sel), sizes=sizes, gts=gts, obj_ids=obj_ids, name=dataset.name)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -281,14 +277,14 @@ def _cocoeval_cls():
     return BopCOCOeval
 
 
-def coco_gt_dict(es: EvalSet, bbox_type: str = "amodal", ignore_below: float = bop_dataset.IGNORE_VISIB_FRACT):
+def coco_gt_dict(eval_set: EvalSet, bbox_type: str = "amodal", ignore_below: float = bop_dataset.IGNORE_VISIB_FRACT):
     """COCO GT dict + (scene_id, im_id) -> COCO image id."""
     if bbox_type not in ("amodal", "modal"):
         raise EvalError(f"bbox_type: expected 'amodal' or 'modal', got {bbox_type!r}")
-    img_ids = {key: i for i, key in enumerate(es.images)}
-    images = [{"id": i, "height": es.sizes[k][0], "width": es.sizes[k][1]} for k, i in img_ids.items()]
+    img_ids = {key: i for i, key in enumerate(eval_set.images)}
+    images = [{"id": i, "height": eval_set.sizes[k][0], "width": eval_set.sizes[k][1]} for k, i in img_ids.items()]
     anns = []
-    for n, g in enumerate(es.gts):
+    for n, g in enumerate(eval_set.gts):
         anns.append({
             "id": n + 1,
             "image_id": img_ids[(g.scene_id, g.im_id)],
@@ -299,24 +295,24 @@ def coco_gt_dict(es: EvalSet, bbox_type: str = "amodal", ignore_below: float = b
             "iscrowd": 0,
             "bop_ignore": int(g.visib_fract < ignore_below),
         })
-    cats = [{"id": o, "name": str(o)} for o in es.obj_ids]
+    cats = [{"id": o, "name": str(o)} for o in eval_set.obj_ids]
     return {"images": images, "annotations": anns, "categories": cats}, img_ids
 
 
 def coco_ap(
-    es: EvalSet,
+    eval_set: EvalSet,
     records: Sequence[dict],
     ann_type: str = "bbox",
     bbox_type: str = "amodal",
     keep_ignore: bool = True,
     ignore_below: float = bop_dataset.IGNORE_VISIB_FRACT,
 ) -> APResult:
-    """BOP AP of ``records`` (BOP result dicts) against ``es``; records outside ``es.images`` are dropped."""
+    """BOP AP of ``records`` (BOP result dicts) against ``eval_set``; records outside ``eval_set.images`` are dropped."""
     from pycocotools.coco import COCO
 
     if ann_type not in ("bbox", "segm"):
         raise EvalError(f"ann_type: expected 'bbox' or 'segm', got {ann_type!r}")
-    gt_dict, img_ids = coco_gt_dict(es, bbox_type, ignore_below)
+    gt_dict, img_ids = coco_gt_dict(eval_set, bbox_type, ignore_below)
     dts = []
     for r in records:
         key = (r["scene_id"], r["image_id"])
@@ -390,22 +386,22 @@ def visib_bin(vf: float, n_bins: int = N_VISIB_BINS) -> int:
     return min(int(np.floor(vf * n_bins + 1e-9)), n_bins - 1)
 
 
-def recalled_gt(es: EvalSet, records: Sequence[dict], bbox_type: str = "amodal", iou_thr: float = VISIB_IOU,
+def recalled_gt(eval_set: EvalSet, records: Sequence[dict], bbox_type: str = "amodal", iou_thr: float = VISIB_IOU,
                 min_score: float = 0.0) -> np.ndarray:
-    """bool per ``es.gts``: matched one-to-one (greedy by score) by a same-object detection with box IoU > thr."""
+    """bool per ``eval_set.gts``: matched one-to-one (greedy by score) by a same-object detection with box IoU > thr."""
     by_key: dict[tuple[int, int, int], list[int]] = {}
-    for n, g in enumerate(es.gts):
+    for n, g in enumerate(eval_set.gts):
         by_key.setdefault((g.scene_id, g.im_id, g.obj_id), []).append(n)
     dets: dict[tuple[int, int, int], list[dict]] = {}
     for r in records:
         if r.get("bbox") and float(r["score"]) >= min_score:
             dets.setdefault((r["scene_id"], r["image_id"], r["category_id"]), []).append(r)
-    hit = np.zeros(len(es.gts), bool)
+    hit = np.zeros(len(eval_set.gts), bool)
     for key, gis in by_key.items():
         ds = sorted(dets.get(key, []), key=lambda r: -float(r["score"]))
         if not ds:
             continue
-        gb = [es.gts[i].bbox_amodal if bbox_type == "amodal" else es.gts[i].bbox_modal for i in gis]
+        gb = [eval_set.gts[i].bbox_amodal if bbox_type == "amodal" else eval_set.gts[i].bbox_modal for i in gis]
         ious = box_iou_xywh([d["bbox"] for d in ds], gb)
         for di in range(len(ds)):
             cand = np.where(~hit[gis] & (ious[di] > iou_thr))[0]
@@ -414,11 +410,11 @@ def recalled_gt(es: EvalSet, records: Sequence[dict], bbox_type: str = "amodal",
     return hit
 
 
-def visib_table(es: EvalSet, records: Sequence[dict], bbox_type: str = "amodal", iou_thr: float = VISIB_IOU,
+def visib_table(eval_set: EvalSet, records: Sequence[dict], bbox_type: str = "amodal", iou_thr: float = VISIB_IOU,
                 n_bins: int = N_VISIB_BINS, min_score: float = 0.0) -> list[VisibBin]:
-    hit = recalled_gt(es, records, bbox_type, iou_thr, min_score)
+    hit = recalled_gt(eval_set, records, bbox_type, iou_thr, min_score)
     bins = [VisibBin(i / n_bins, (i + 1) / n_bins, 0, 0) for i in range(n_bins)]
-    for g, h in zip(es.gts, hit):
+    for g, h in zip(eval_set.gts, hit):
         b = bins[visib_bin(g.visib_fract, n_bins)]
         b.total += 1
         b.recalled += int(h)
@@ -430,7 +426,7 @@ def visib_table(es: EvalSet, records: Sequence[dict], bbox_type: str = "amodal",
 # ----------------------------------------------------------------------------------------------------
 
 
-def evaluate(es: EvalSet, records: Sequence[dict], method: str = "clon", bbox_type: str = "amodal",
+def evaluate(eval_set: EvalSet, records: Sequence[dict], method: str = "clon", bbox_type: str = "amodal",
              keep_ignore: bool = True, ann_types: Sequence[str] = ("bbox", "segm"), random_weights: bool | None = None,
              oracle: bool = False, calibration: dict | None = None, source_known: bool = True) -> EvalReport:
     """bbox + segm AP and the visible-fraction table; an empty result set gives AP 0 and a warning.
@@ -440,26 +436,26 @@ def evaluate(es: EvalSet, records: Sequence[dict], method: str = "clon", bbox_ty
     records = list(records)
     bop_results.validate_results(records)
     warns = []
-    keys = set(es.images)
+    keys = set(eval_set.images)
     n_in = sum(1 for r in records if (r["scene_id"], r["image_id"]) in keys)
     if not records:
         warns.append("the result set is empty: AP is 0")
     elif n_in == 0:
-        warns.append(f"none of the {len(records)} detections is in a target image of {es.name}: AP is 0")
+        warns.append(f"none of the {len(records)} detections is in a target image of {eval_set.name}: AP is 0")
     elif n_in < len(records):
         warns.append(f"{len(records) - n_in} of {len(records)} detections are outside the target images and were dropped")
-    unknown = sorted({r["category_id"] for r in records} - set(es.obj_ids))
+    unknown = sorted({r["category_id"] for r in records} - set(eval_set.obj_ids))
     if unknown:
-        warns.append(f"detections name object ids that are not in {es.name}: {unknown[:10]}")
+        warns.append(f"detections name object ids that are not in {eval_set.name}: {unknown[:10]}")
     if "segm" in ann_types and records and not any("segmentation" in r for r in records):
         warns.append("no detection has a segmentation: segm AP is 0")
     for w in warns:
         warnings.warn(w, stacklevel=2)
-    res = {k: coco_ap(es, records, k, bbox_type, keep_ignore) if k in ann_types else None for k in ("bbox", "segm")}
-    vis = visib_table(es, records, bbox_type)
+    res = {k: coco_ap(eval_set, records, k, bbox_type, keep_ignore) if k in ann_types else None for k in ("bbox", "segm")}
+    vis = visib_table(eval_set, records, bbox_type)
     cfg = {"bbox_type": bbox_type, "keep_ignore": keep_ignore, "ignore_below": bop_dataset.IGNORE_VISIB_FRACT,
            "iou_thrs": [round(float(t), 2) for t in IOU_THRS], "visib_iou": VISIB_IOU}
-    return EvalReport(es.name, method, len(es.images), res["bbox"], res["segm"], vis, cfg, warns,
+    return EvalReport(eval_set.name, method, len(eval_set.images), res["bbox"], res["segm"], vis, cfg, warns,
                       random_weights=random_weights, oracle=oracle, calibration=calibration, source_known=source_known)
 
 

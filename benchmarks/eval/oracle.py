@@ -2,7 +2,7 @@
 
 Random-weight models give AP ~ 0, which cannot tell a bug from noise. Instead:
 
-* :class:`OracleProposals` replaces SAM 3 with the rendered GT visible masks plus the distractor masks
+* :class:`BopGtProposals` replaces SAM 3 with the rendered GT visible masks plus the distractor masks
   of the image (so assignment must *reject* some proposals and label the rest);
 * :func:`colour_descriptor_graph` is a hand-built ONNX graph with the DINOv3 interface
   (``pixel_values [B,3,224,224]`` ImageNet-normalised -> ``cls_token [B,D]``, ``patch_tokens [B,196,D]``)
@@ -25,10 +25,15 @@ import numpy as np
 
 from clon.fileio import write_bytes_atomic
 from clon.artifacts import bop_dataset
+from clon.artifacts.manifest import IMAGENET_MEAN, IMAGENET_STD
+from clon.artifacts.object_set import LinguisticMemory, ObjectInfo, ObjectSetMemory, OnboardedObject
+from clon.benchmarks.eval.scaleout import bundle_detector
+from clon.benchmarks.synth import load_distractor_masks, load_models
+from clon.export.pack import pack_bundle
+from clon.onboarding.render import LINEMOD_K, SceneRenderer, render_templates
+from clon.runtime.descriptors import mask_boxes
 from clon.runtime.proposals import Proposals
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 CHROMA_STEP = 4  # grid step 1/4 on the chromaticity triangle -> 15 reference chromaticities
 CHROMA_SIGMA = 0.12
 DARK = 0.15  # pixels with r + g + b below this (in [0, 3]) carry reduced weight (black = background)
@@ -39,7 +44,7 @@ DARK = 0.15  # pixels with r + g + b below this (in [0, 3]) carry reduced weight
 # ----------------------------------------------------------------------------------------------------
 
 
-class OracleProposals:
+class BopGtProposals:
     """``rgb -> Proposals`` that returns the GT visible masks (+ distractors) of the current image.
 
     The runner calls :meth:`set_image` before each detection; masks below ``min_area`` pixels are left
@@ -53,23 +58,19 @@ class OracleProposals:
         self.min_area = min_area
         self._masks: np.ndarray | None = None
 
-    def set_image(self, ds: bop_dataset.BopDataset, scene_id: int, im_id: int) -> None:
-        from clon.benchmarks.synth import load_distractor_masks
-
-        masks = [ds.load_mask(scene_id, im_id, gi, visib=True) for gi in range(len(ds.gt(scene_id, im_id)))]
+    def set_image(self, dataset: bop_dataset.BopDataset, scene_id: int, im_id: int) -> None:
+        masks = [dataset.load_mask(scene_id, im_id, gi, visib=True) for gi in range(len(dataset.gt(scene_id, im_id)))]
         if self.with_distractors:
-            masks += load_distractor_masks(ds, scene_id, im_id)
+            masks += load_distractor_masks(dataset, scene_id, im_id)
         masks = [m for m in masks if m.sum() >= self.min_area]
-        self._masks = np.stack(masks) if masks else np.zeros((0, *ds.load_rgb(scene_id, im_id).shape[:2]), bool)
+        self._masks = np.stack(masks) if masks else np.zeros((0, *dataset.load_rgb(scene_id, im_id).shape[:2]), bool)
 
     def __call__(self, rgb: np.ndarray) -> Proposals:
-        from clon.runtime.descriptors import mask_boxes
-
         if self._masks is None:
-            raise RuntimeError("OracleProposals: set_image() was not called")
+            raise RuntimeError("BopGtProposals: set_image() was not called")
         m = self._masks
         if m.shape[1:] != rgb.shape[:2]:
-            raise RuntimeError(f"OracleProposals: masks {m.shape[1:]} do not match the image {rgb.shape[:2]}")
+            raise RuntimeError(f"BopGtProposals: masks {m.shape[1:]} do not match the image {rgb.shape[:2]}")
         n = len(m)
         return Proposals(masks=m.copy(), boxes_xyxy=mask_boxes(m), scores=np.ones(n, np.float32),
                          prompt_ids=np.zeros(n, np.int32))
@@ -77,9 +78,7 @@ class OracleProposals:
 
 def oracle_detector(spec) -> "callable":
     """``RunSpec`` factory: the bundle's Detector with oracle proposals (``spec.options``: with_distractors)."""
-    from clon.benchmarks.eval.scaleout import bundle_detector
-
-    src = OracleProposals(with_distractors=bool(spec.options.get("with_distractors", True)))
+    src = BopGtProposals(with_distractors=bool(spec.options.get("with_distractors", True)))
     return bundle_detector(spec, proposal_source=src)
 
 
@@ -183,10 +182,7 @@ def build_object_set(models_dir: str | Path, template_size: tuple[int, int] = (3
     """An ``ObjectSetMemory`` of a BOP models folder: real templates, fixed phrases, no VLM."""
     import trimesh
 
-    from clon.artifacts.object_set import LinguisticMemory, ObjectInfo, ObjectSetMemory, OnboardedObject
-    from clon.benchmarks.synth import load_models
-    from clon.onboarding.render import LINEMOD_K, SceneRenderer, render_templates
-    from clon.runtime import cues
+    from clon.artifacts import cue_weights as cues
 
     w, h = template_size
     K = LINEMOD_K.copy()
@@ -210,8 +206,6 @@ def build_object_set(models_dir: str | Path, template_size: tuple[int, int] = (3
 
 def pack_oracle_bundle(object_set, out_path: str | Path, work_dir: str | Path) -> Path:
     """An onboarded set (folder or ``ObjectSetMemory``) packed with the colour descriptor graph."""
-    from clon.export.pack import pack_bundle
-
     graph = colour_descriptor_graph(Path(work_dir) / "colour_descriptor.onnx")
     info = {"dinov3": {"name": "clon-colour-histogram (test oracle)", "random_weights": False}}
     return pack_bundle(object_set, {"dinov3": graph}, out_path, info, patch_dtype="float32")
@@ -238,7 +232,6 @@ def pack_real_oracle_bundle(object_set, out_path: str | Path, work_dir: str | Pa
     patches = the 7 x 7 map); parity with torch is checked by export's own tests, not here."""
     from clon.export.descriptor_backbones import get_descriptor
     from clon.export.dinov3_onnx import export_dinov3
-    from clon.export.pack import pack_bundle
 
     desc = get_descriptor(REAL_DESCRIPTOR)
     graph = export_dinov3(desc, Path(work_dir))

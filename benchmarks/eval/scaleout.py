@@ -22,9 +22,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
+from tqdm import tqdm
+
 from clon.artifacts import bop_dataset, bop_results
+from clon.artifacts.bundle import read_bundle
 from clon.errors import ClonError
-from clon.fileio import remove_stale_temps, write_bytes_atomic, write_json_atomic
+from clon.fileio import check_output_dir, remove_stale_temps, write_bytes_atomic, write_json_atomic
+from clon.runtime.batch import detect_image
+from clon.runtime.detector import Detector, DetectorConfig
+from clon.runtime.sessions import SessionOptions
 
 DEFAULT_FACTORY = "clon.benchmarks.eval.scaleout:bundle_detector"
 
@@ -60,10 +66,6 @@ def build(spec: RunSpec) -> ImageFn:
 
 def bundle_detector(spec: RunSpec, proposal_source=None) -> ImageFn:
     """The runtime Detector of ``spec.bundle`` (SAM 3 proposals unless a proposal source is given)."""
-    from clon.runtime.batch import detect_image
-    from clon.runtime.detector import Detector, DetectorConfig
-    from clon.runtime.sessions import SessionOptions
-
     if not spec.bundle:
         raise RunError("no bundle given (--bundle BUNDLE.clon)")
     cfg = dict(spec.config)
@@ -109,8 +111,6 @@ def run_record(spec: RunSpec) -> dict:
     """What produced a work folder's results: compared field by field when a run resumes."""
     sha = None
     if spec.bundle:
-        from clon.artifacts.bundle import read_bundle
-
         sha = read_bundle(spec.bundle).manifest_sha256
     rec = {
         "schema": RUN_SCHEMA,
@@ -158,8 +158,6 @@ def clear_work(work: Path) -> list[Path]:
 def claim_work(work: Path, spec: RunSpec, restart: bool = False) -> None:
     """Tie a work folder to one run: resuming is only safe when the bundle content, the detector settings
     and the dataset selection are the same. ``restart`` discards whatever results the folder holds."""
-    from clon.fileio import check_output_dir
-
     work = check_output_dir(work, "work folder")
     work.mkdir(parents=True, exist_ok=True)
     new = run_record(spec)
@@ -221,8 +219,6 @@ def run_local(spec: RunSpec, images: Sequence[tuple[int, int]], work: str | Path
               fn: ImageFn | None = None, restart: bool = False) -> list[dict]:
     """Single process; ``fn`` reuses an already-built detector (ablations build one per setting);
     ``restart`` discards the results a previous run left in ``work``."""
-    from tqdm import tqdm
-
     work = Path(work)
     claim_work(work, spec, restart=restart)
     todo = [k for k in sorted(images) if k not in done_images(work, images)]
@@ -260,7 +256,6 @@ def run_ray(spec: RunSpec, images: Sequence[tuple[int, int]], work: str | Path, 
     The work folder must be visible to every worker (shared file system on a real cluster).
     """
     import ray
-    from tqdm import tqdm
 
     work = Path(work).resolve()
     claim_work(work, spec, restart=restart)

@@ -103,7 +103,7 @@ NOT_MEANINGFUL_TINY = "not meaningful at tiny size"
 
 
 def targets(results: list[dict], primary: str, sizes, micro: dict | None, full_size: bool, tiny: bool = False) -> list[dict]:
-    """The issue's targets against this run. The ratio, share and memory targets are set for full-size models: with
+    """The benchmark's targets against this run. The ratio, share and memory targets are set for full-size models: with
     ``tiny`` models they are reported with ``met`` None and ``judged`` :data:`NOT_MEANINGFUL_TINY`, never "NO"."""
     idx = _row_index(results)
     by_path: dict[str, dict[int, dict]] = {}

@@ -6,12 +6,14 @@ happens inside a handler.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from clon import cli_args
-from clon.benchmarks.latency.constants import (DEFAULT_PATHS, PATH_KINDS, PRECISIONS, TINY_MICRO_SIZES, TINY_PATHS, TINY_PRECISIONS,
+from clon.artifacts.manifest import PRECISIONS
+from clon.benchmarks.latency.constants import (DEFAULT_PATHS, PATH_KINDS, TINY_MICRO_SIZES, TINY_PATHS, TINY_PRECISIONS,
                                              TINY_REPEATS, TINY_SIZES)
-from clon.benchmarks.latency.options import BenchOptions
+from clon.benchmarks.latency.options import BenchOptions, options_from_args, parse_wxh
 
 DEFAULT_FRAMES = "640x480,1920x1080,3840x2160,16x5000,5000x16"
 MAX_REPEATS = 10_000  # timed calls per measurement
@@ -99,7 +101,6 @@ def register(sub) -> None:
 
 def _cli(args) -> int:
     from clon.benchmarks.latency.harness import run_bench
-    from clon.benchmarks.latency.options import options_from_args
     from clon.benchmarks.latency.report import report_markdown
 
     opts = options_from_args(args)
@@ -111,14 +112,10 @@ def _cli(args) -> int:
 
 
 def _frames(text: str) -> list[tuple[int, int]]:
-    from clon.benchmarks.latency.options import parse_wxh
-
     return [parse_wxh(item, "--frames (WxH[,WxH...])") for item in (t.strip() for t in text.split(",") if t.strip())]
 
 
 def cmd_micro(args) -> int:
-    import json
-
     from clon.benchmarks.latency import micro
 
     every = not (args.preprocess or args.nms or args.entropy)

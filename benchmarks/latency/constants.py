@@ -5,6 +5,7 @@ Standard library only: the CLI reads its defaults and choices from here without 
 
 from __future__ import annotations
 
+from clon.artifacts.manifest import GENERIC_PROMPTS
 from clon.errors import ClonError
 
 
@@ -19,7 +20,6 @@ TINY_PRECISIONS = ("fp32",)
 TINY_REPEATS = 1
 TINY_MICRO_SIZES = (50, 200)
 PHRASES_PER_OBJECT = 4
-GENERIC_PROMPTS = ("object", "small object")
 N_VIEWS = 42
 # Paper appendix, "latency and memory consumption per image", row "Ours" (GPU, SAM 3 per prompt).
 PAPER_ROWS = {
@@ -42,10 +42,9 @@ DEFAULT_PATHS = ("clon", "torch", "reference", "floor")
 # CPUs); its rows are named clon-<engine>-<precision>
 ENGINE_PATHS = ("openvino",)
 TORCH_ATTENTION = {"torch": "sdpa", "reference": "sdpa", "reference-eager": "eager"}
-PRECISIONS = ("fp32", "fp16", "int8")
 KEPT_PER_PROMPT = 2.0
 IMAGE_HW = (480, 640)
-# Targets of the benchmark issue (reported as measured ratios, never asserted on timing in tests).
+# Targets of the benchmark (reported as measured ratios, never asserted on timing in tests).
 TARGET_REF_RATIO_122 = 10.0
 TARGET_REF_RATIO_10 = 4.5
 TARGET_FLOOR_RATIO = 1.1

@@ -10,7 +10,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from clon import __version__
+from clon.artifacts.bundle import read_bundle
 from clon.benchmarks.latency.constants import ENGINE_PATHS, TORCH_ATTENTION, BenchError
+from clon.benchmarks.latency.micro import run_micro
+from clon.runtime.config import SAM3_SCORE_THRESHOLD
 from clon.benchmarks.latency.options import BenchOptions
 from clon.benchmarks.latency.progress import progress
 from clon.benchmarks.latency.report import build_report, write_outputs
@@ -40,16 +44,12 @@ def _run_subprocess(mode: str, spec: dict, work: Path, name: str, timeout: float
 
 
 def _prepare_key(opts: BenchOptions, n_objects: int) -> str:
-    from clon import __version__
-
     return f"{__version__}|{opts.random}|{opts.seed}|{n_objects}|{','.join(sorted(opts.precisions))}"
 
 
 def _prepare(opts: BenchOptions, work: Path) -> dict:
     n_objects = max(opts.sizes)
     if opts.bundle:
-        from clon.artifacts.bundle import read_bundle
-
         b = read_bundle(opts.bundle)
         n_have = len(b.manifest.objects)
         if n_have < n_objects:
@@ -101,7 +101,7 @@ def run_bench(opts: BenchOptions) -> dict:
         threshold = opts.score_threshold
         calibration = None
         if threshold is None and not random_weights:
-            threshold = 0.5
+            threshold = SAM3_SCORE_THRESHOLD
         results, errors = [], []
         primary = "fp32" if "fp32" in bundles else next(iter(bundles))
         order = []
@@ -141,8 +141,6 @@ def run_bench(opts: BenchOptions) -> dict:
                 results.append(res)
         micro = None
         if opts.micro:
-            from clon.benchmarks.latency.micro import run_micro
-
             progress("micro-benchmarks: mask NMS (numba vs numpy), HSV entropy")
             micro = run_micro(opts.micro_sizes, repeats=max(1, opts.repeats))
         report = build_report(opts, prepared, results, errors, micro, threshold, calibration, random_weights,

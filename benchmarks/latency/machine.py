@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import platform
+import resource
 import subprocess
+from importlib import metadata
 
 
 def _status_kb(field: str) -> float | None:
@@ -26,8 +28,6 @@ def rss_gb() -> float | None:
 def peak_rss_gb() -> float | None:
     kb = _status_kb("VmHWM")
     if kb is None:
-        import resource
-
         kb = float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     return kb / 1024**2
 
@@ -87,7 +87,6 @@ def machine_info() -> dict:
 
 def versions() -> dict:
     out = {}
-    from importlib import metadata
 
     for pkg in ("clon", "numpy", "onnxruntime", "onnxruntime-gpu", "onnx", "torch", "transformers", "numba", "opencv-python-headless"):
         try:

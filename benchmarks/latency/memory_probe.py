@@ -3,20 +3,18 @@
 from __future__ import annotations
 
 import numpy as np
+import onnxruntime as ort
 
 from clon.benchmarks.latency.machine import peak_rss_gb, reset_peak_rss, rss_gb
 from clon.benchmarks.latency.variants import session_options
+from clon.runtime.preprocess import preprocess
+from clon.runtime.proposals import Sam3Proposer
+from clon.runtime.sessions import resolve_providers
 
 
 def decoder_memory_probe(bundle, rgb: np.ndarray, spec: dict) -> dict:
     """Peak memory of one decoder call with 1 and with 2 prompts, on a session without the CPU memory
     arena (so each call's activations are returned and measured on their own); per prompt = the difference."""
-    import onnxruntime as ort
-
-    from clon.runtime.proposals import Sam3Proposer
-    from clon.runtime.preprocess import preprocess
-    from clon.runtime.sessions import resolve_providers
-
     options = session_options(spec)
     if options.providers and options.providers[0] != "cpu":
         return {"skipped": "CPU-only probe"}

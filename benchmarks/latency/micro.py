@@ -1,7 +1,7 @@
 """Micro-benchmarks of the runtime's non-network kernels: mask NMS (numba vs numpy), HSV entropy and
 SAM 3 image preprocessing (banded numba resize vs the former dense-matrix path).
 
-The kernels are the runtime's own (``clon.runtime.nms``, ``clon.runtime.cues``,
+The kernels are the runtime's own (``clon.runtime.nms``, ``clon.artifacts.cue_weights``,
 ``clon.runtime.preprocess``); this module only
 builds realistic inputs, times them (compilation / warm-up excluded, median + spread over repeats) and
 checks that the fast and the reference implementations agree on the inputs it timed.
@@ -17,9 +17,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from clon.benchmarks.latency.constants import IMAGE_HW
+
 NMS_SIZES = (50, 200, 500)
 PREPROCESS_SIZES = ((480, 640), (1080, 1920), (2160, 3840), (5000, 16), (16, 5000))  # (H, W): VGA, 1080p, 4K, strips
-IMAGE_HW = (480, 640)
 DUPLICATES_PER_OBJECT = 4  # prompts that find the same object (4 phrases per object in the memory)
 
 
@@ -103,7 +104,7 @@ def hs_entropy_numpy(rgb: np.ndarray, mask: np.ndarray) -> float:
     """Plain numpy H(I) (bincount over the 180 x 256 (h, s) bins): the baseline the numba kernel is timed against."""
     import cv2
 
-    from clon.runtime import cues
+    from clon.artifacts import cue_weights as cues
 
     hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)
     m = np.asarray(mask, dtype=bool)
@@ -129,7 +130,7 @@ def synthetic_template(image_hw=IMAGE_HW, seed: int = 0) -> tuple[np.ndarray, np
 
 def bench_entropy(repeats: int = 5, views: int = 42, image_hw=IMAGE_HW) -> dict:
     """H(I) of one template and of one object's 42 views (numba kernel vs the numpy baseline)."""
-    from clon.runtime import cues
+    from clon.artifacts import cue_weights as cues
 
     rgb, mask = synthetic_template(image_hw)
     cues.hs_entropy(rgb, mask)  # compile / cache load

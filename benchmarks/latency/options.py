@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from clon.benchmarks.latency.constants import (DEFAULT_PATHS, DEFAULT_SIZES, IMAGE_HW, KEPT_PER_PROMPT, PATH_KINDS, PRECISIONS, TINY_MICRO_SIZES,
+from clon.artifacts.manifest import PRECISIONS
+from clon.benchmarks.latency.constants import (DEFAULT_PATHS, DEFAULT_SIZES, IMAGE_HW, KEPT_PER_PROMPT, PATH_KINDS, TINY_MICRO_SIZES,
                                              TINY_PATHS, TINY_PRECISIONS, TINY_REPEATS, TINY_SIZES, BenchError)
 
 

@@ -26,7 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from clon.errors import ClonError
-from clon.runtime.sessions import ModelMeta, NodeArg, SessionLike
+from clon.runtime.config import SAM3_SCORE_THRESHOLD
+from clon.runtime.proposals import Proposals
+from clon.runtime.session_types import ModelMeta, NodeArg, SessionLike
 
 # ----------------------------------------------------------------------------------------------------
 # A torch module behind the InferenceSession interface
@@ -227,12 +229,10 @@ class ReferenceSam3Proposer:
         dev = _device(self.model)
         return (torch.tensor([enc.ids], dtype=torch.long, device=dev), torch.tensor([enc.attention_mask], dtype=torch.long, device=dev))
 
-    def propose(self, rgb: np.ndarray, prompt_ids, chunk_size: int = 1, score_threshold: float = 0.5, *, checked: bool = False):
+    def propose(self, rgb: np.ndarray, prompt_ids, chunk_size: int = 1, score_threshold: float = SAM3_SCORE_THRESHOLD, *, checked: bool = False):
         """rgb -> (Proposals pooled over prompts, timings) — same contract as the runtime proposer
         (``checked``: accepted for that contract; the benchmark's images are built valid)."""
         import torch
-
-        from clon.runtime.proposals import Proposals
 
         prompt_ids = np.asarray(prompt_ids, dtype=np.int64)
         run_ids = prompt_ids if self.max_prompts is None else prompt_ids[: self.max_prompts]

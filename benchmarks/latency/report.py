@@ -11,6 +11,7 @@ from pathlib import Path
 from clon.benchmarks.latency.analysis import med, ratios, targets
 from clon.benchmarks.latency.constants import NETWORK_STAGES, PAPER_ROWS, RANDOM_NOTE, SCHEMA, STAGES, prompts_for
 from clon.benchmarks.latency.machine import machine_info, versions
+from clon.benchmarks.latency.micro import micro_markdown
 from clon.benchmarks.latency.options import BenchOptions
 from clon.fileio import write_text_atomic
 
@@ -54,12 +55,10 @@ def _fmt(v, spec=".2f", none="–"):
     return none if v is None else format(v, spec)
 
 
-def report_markdown(rep: dict) -> str:
+def _header_lines(rep: dict) -> list[str]:
+    """Title, the tiny-model and random-weight warnings, the machine and the run plan."""
     cfg = rep["config"]
     m = rep["machine"]
-    primary = rep["primary"]
-    idx = {(r["path"], r["objects"]): r for r in rep["rows"]}
-    path_names = [p["name"] for p in rep["paths"]]
     lines = [f"# clon bench: latency and memory per image ({rep['models']} models)", ""]
     if rep.get("tiny_models"):
         lines += ["> **Tiny models**: the targets below are set for full-size models; those that depend on model size "
@@ -67,7 +66,7 @@ def report_markdown(rep: dict) -> str:
     if rep["random_weights"]:
         lines += [f"> **{RANDOM_NOTE}.** Score threshold calibrated to keep ~{cfg['kept_per_prompt']:g} queries per prompt "
                   f"(threshold {_fmt(cfg['score_threshold_used'], '.4f')}); the same threshold for every path.", ""]
-    lines += [
+    return lines + [
         f"Machine: {m.get('cpu_model', '?')}, {m.get('cpu_affinity') or m.get('cpu_count')} cores usable, "
         f"{m.get('mem_total_gb', '?')} GB RAM, load average at start {', '.join(f'{x:.1f}' for x in m.get('loadavg', []))}; "
         f"providers {', '.join(cfg['providers'])}, threads {cfg['threads'] or 'all'}. "
@@ -75,35 +74,48 @@ def report_markdown(rep: dict) -> str:
         f"Run: sizes {cfg['sizes']} objects (4 phrases + 2 generic prompts each), {cfg['warmup']} warm-up image(s) excluded, "
         f"median of {cfg['repeats']} timed image(s) {cfg['image_hw'][1]}x{cfg['image_hw'][0]}; each path in its own process "
         f"(peak RSS = VmHWM reset per image; the warm-up images' peak in parentheses). Wall time {rep['wall_s'] / 60:.1f} min.",
-        "",
+    ]
+
+
+def _path_row(label: str, name: str, r: dict, base) -> str:
+    """One measured row of the paper-shaped table; ``base`` is the primary path's median time at that size."""
+    c = r["counts"]
+    props = f"{c.get('proposals', '–')} → {c.get('proposals_nms', '–')}" if "proposals" in c else f"{c.get('crops', '–')} crops"
+    t = med(r)
+    note = ""
+    if (r.get("extra") or {}).get("time_scale", 1.0) != 1.0:
+        note = f" (SAM 3 part ×{r['extra']['time_scale']:.1f} from {r['extra']['prompts_run']} prompts)"
+    first = r.get("warmup_peak_rss_gb")
+    first = f" (warm-up {_fmt(first)})" if first is not None else ""
+    return (f"| {label} | {r['prompts']} | {name}{note} | {props} | {c.get('detections', '–')} | {_fmt(r['peak_rss_gb'])}{first}"
+            f"{'' if r.get('gpu_memory_gb') is None else ' RSS, ' + _fmt(r['gpu_memory_gb']) + ' GPU'} | "
+            f"{_fmt(t)} ± {_fmt(r['stages']['total']['iqr'])} | {_fmt(t / base if base and t else None)}x |")
+
+
+def _paper_table_lines(rep: dict) -> list[str]:
+    """Per size: every path's row, then the paper's own row for that size (the appendix's latency table)."""
+    idx = {(r["path"], r["objects"]): r for r in rep["rows"]}
+    primary = rep["primary"]
+    lines = [
         "## Per image, laid out like the paper's table",
         "",
         "| Dataset (# targets) | # prompts | Path | # proposals (before → after NMS) | # det | Det memory (GB) | Det time (s) | time / clon |",
         "|---|---:|---|---:|---:|---:|---:|---:|",
     ]
-    for n in cfg["sizes"]:
+    for n in rep["config"]["sizes"]:
         paper = PAPER_ROWS.get(n, {})
         label = f"{paper.get('dataset', 'custom')} ({n})"
         base = med(idx[(primary, n)]) if (primary, n) in idx else None
-        for name in path_names:
-            r = idx.get((name, n))
-            if r is None:
-                continue
-            c = r["counts"]
-            props = f"{c.get('proposals', '–')} → {c.get('proposals_nms', '–')}" if "proposals" in c else f"{c.get('crops', '–')} crops"
-            t = med(r)
-            note = ""
-            if (r.get("extra") or {}).get("time_scale", 1.0) != 1.0:
-                note = f" (SAM 3 part ×{r['extra']['time_scale']:.1f} from {r['extra']['prompts_run']} prompts)"
-            first = r.get("warmup_peak_rss_gb")
-            first = f" (warm-up {_fmt(first)})" if first is not None else ""
-            lines.append(f"| {label} | {r['prompts']} | {name}{note} | {props} | {c.get('detections', '–')} | {_fmt(r['peak_rss_gb'])}{first}"
-                         f"{'' if r.get('gpu_memory_gb') is None else ' RSS, ' + _fmt(r['gpu_memory_gb']) + ' GPU'} | "
-                         f"{_fmt(t)} ± {_fmt(r['stages']['total']['iqr'])} | {_fmt(t / base if base and t else None)}x |")
+        lines += [_path_row(label, p["name"], idx[(p["name"], n)], base) for p in rep["paths"] if (p["name"], n) in idx]
         if paper:
             lines.append(f"| {label} | {prompts_for(n)} | *paper: Ours (GPU, SAM 3 per prompt)* | {paper['proposals']} (after) | – | "
                          f"{paper['det_memory_gb']:.2f} (GPU) | {paper['det_time_s']:.2f} | – |")
-    lines += ["", "## Where the time goes (median seconds per image)", ""]
+    return lines
+
+
+def _stage_lines(rep: dict) -> list[str]:
+    """Median seconds per stage and the non-network share, one row per (size, path)."""
+    lines = ["## Where the time goes (median seconds per image)", ""]
     stage_cols = [s for s in STAGES if any((r["stages"].get(s) or {}).get("median") for r in rep["rows"])]
     lines.append("| objects | prompts | path | " + " | ".join(stage_cols) + " | non-network |")
     lines.append("|---:|---:|---|" + "---:|" * (len(stage_cols) + 1))
@@ -111,15 +123,20 @@ def report_markdown(rep: dict) -> str:
         nn = r.get("non_network_share")
         lines.append(f"| {r['objects']} | {r['prompts']} | {r['path']} | " + " | ".join(_fmt(med(r, s), '.3f') for s in stage_cols)
                      + f" | {_fmt(None if nn is None else 100 * nn, '.1f')} % |")
-    lines += ["", "## Ratios (same run, same inputs)", "",
-              "References: *reference* = transformers `Sam3Model` once per prompt with its default attention (sdpa), "
-              "`torch.inference_mode`, the same threads; *reference-eager* = the same with `attn_implementation=\"eager\"` "
-              "(a second row only); *torch* = clon's orchestration with PyTorch sdpa modules; *floor* = per network stage "
-              "the faster of clon's ORT graphs called one by one and PyTorch sdpa (*ORT floor*: the ORT calls alone); "
-              "*clon-openvino-fp32* = the clon runtime on the fp32 bundle with `--engine openvino --compute auto` "
-              "(bf16 where the CPU has bf16 matrix units).", "",
-              "| Dataset | prompts | reference (sdpa) / clon | reference (eager) / clon | torch (sdpa) / clon | clon / floor | "
-              "clon / ORT floor | clon encoder / sdpa encoder | non-network share |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    return lines
+
+
+def _ratio_lines(rep: dict) -> list[str]:
+    """The ratios between paths of the same run, with what each reference path is."""
+    lines = ["## Ratios (same run, same inputs)", "",
+             "References: *reference* = transformers `Sam3Model` once per prompt with its default attention (sdpa), "
+             "`torch.inference_mode`, the same threads; *reference-eager* = the same with `attn_implementation=\"eager\"` "
+             "(a second row only); *torch* = clon's orchestration with PyTorch sdpa modules; *floor* = per network stage "
+             "the faster of clon's ORT graphs called one by one and PyTorch sdpa (*ORT floor*: the ORT calls alone); "
+             "*clon-openvino-fp32* = the clon runtime on the fp32 bundle with `--engine openvino --compute auto` "
+             "(bf16 where the CPU has bf16 matrix units).", "",
+             "| Dataset | prompts | reference (sdpa) / clon | reference (eager) / clon | torch (sdpa) / clon | clon / floor | "
+             "clon / ORT floor | clon encoder / sdpa encoder | non-network share |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rep["ratios"]:
         ext = f" (ref. from {r['reference_extrapolated_from_prompts']} prompts)" if r.get("reference_extrapolated_from_prompts") else ""
         nn = r.get("non_network_share")
@@ -127,14 +144,22 @@ def report_markdown(rep: dict) -> str:
                      f"{_fmt(r.get('reference_eager_over_clon'))}x | {_fmt(r['torch_over_clon'])}x | {_fmt(r['clon_over_floor'])} | "
                      f"{_fmt(r.get('clon_over_ort_floor'))} | {_fmt(r.get('encoder_clon_over_sdpa'))} | "
                      f"{_fmt(None if nn is None else 100 * nn, '.1f')} % |")
-    lines += ["", "## Targets", "", "| target | goal | value | how | met |", "|---|---|---:|---|:--:|"]
+    return lines
+
+
+def _target_lines(rep: dict) -> list[str]:
+    lines = ["## Targets", "", "| target | goal | value | how | met |", "|---|---|---:|---|:--:|"]
     for t in rep["targets"]:
         judged = t.get("judged") or ("–" if t["met"] is None else ("yes" if t["met"] else "NO"))
         value = _fmt(t["value"], ".3g") + (f" {t['unit']}" if t.get("unit") and t["value"] is not None else "")
         lines.append(f"| {t['name']} | {t['target']} | {value} | {t['how']} | {judged} |")
-    if rep.get("micro"):
-        from clon.benchmarks.latency.micro import micro_markdown
+    return lines
 
+
+def report_markdown(rep: dict) -> str:
+    lines = [*_header_lines(rep), "", *_paper_table_lines(rep), "", *_stage_lines(rep), "", *_ratio_lines(rep), "",
+             *_target_lines(rep)]
+    if rep.get("micro"):
         lines += ["", "## Micro-benchmarks", "", micro_markdown(rep["micro"])]
     if rep.get("errors"):
         lines += ["", "## Failed paths", ""] + [f"- {e['path']}: {e['error']}" for e in rep["errors"]]

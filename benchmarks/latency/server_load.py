@@ -26,6 +26,7 @@ the server closes it; ``slow-body`` 3 POSTs declaring a 64 MiB body and sending 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import http.client
 import io
@@ -33,6 +34,7 @@ import json
 import math
 import os
 import selectors
+import signal
 import socket
 import struct
 import subprocess
@@ -46,7 +48,16 @@ from pathlib import Path
 
 import numpy as np
 
-IMAGE_HW = (240, 320)
+from clon.artifacts.object_set import Templates
+from clon.benchmarks.latency.machine import machine_info
+from clon.export.toy_bundle import toy_bundle
+from clon.fileio import check_output_dir, write_json_atomic, write_text_atomic
+from clon.runtime.client import DetectionClient
+from clon.runtime.descriptors import mask_boxes
+from clon.runtime.detector import Detector, DetectorConfig
+from clon.runtime.proposals import Proposals
+
+REQUEST_IMAGE_HW = (240, 320)
 BOMB_SIDE = 8192  # 67 MP > the default 50 MP limit; decoded: 67 MB gray (201 MB as RGB)
 
 
@@ -55,9 +66,6 @@ BOMB_SIDE = 8192  # 67 MP > the default 50 MP limit; decoded: 67 MB gray (201 MB
 
 def toy_proposals(rgb: np.ndarray):
     """Two fixed box proposals scaled to the image (stands in for SAM 3)."""
-    from clon.runtime.descriptors import mask_boxes
-    from clon.runtime.proposals import Proposals
-
     h, w = rgb.shape[:2]
     masks = np.zeros((2, h, w), bool)
     masks[0, h // 4:h // 2, w // 4:w // 2] = True
@@ -67,9 +75,6 @@ def toy_proposals(rgb: np.ndarray):
 
 def toy_server_bundle(out: str | os.PathLike) -> Path:
     """A two-object toy bundle from synthetic templates (coloured squares); needs onnx (build side)."""
-    from clon.artifacts.object_set import Templates
-    from clon.export.toy_bundle import toy_bundle
-
     out = Path(out)
     K = np.array([[200.0, 0, 64], [0, 200.0, 64], [0, 0, 1]])
     templates = []
@@ -107,10 +112,6 @@ def load_server_module(path: str | None):
 def serve(bundle: str, port_file: str, limits: dict, server_module: str | None = None) -> None:
     """Server process: toy detector on 127.0.0.1, any free port (written to ``port_file``); ``limits``
     are ``ServerLimits`` fields (those the server module knows; the rest are its defaults)."""
-    import dataclasses
-
-    from clon.runtime.detector import Detector, DetectorConfig
-
     srv = load_server_module(server_module)
     det = Detector.from_bundle(bundle, DetectorConfig(tau_match=0.0), proposal_source=toy_proposals)
     known = {f.name for f in dataclasses.fields(srv.ServerLimits)}
@@ -178,7 +179,7 @@ class ServerProcess:
 
 
 def good_npz(seed: int = 0) -> bytes:
-    rgb = np.random.default_rng(seed).integers(0, 256, (*IMAGE_HW, 3), dtype=np.uint8)
+    rgb = np.random.default_rng(seed).integers(0, 256, (*REQUEST_IMAGE_HW, 3), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez(buf, rgb=rgb)
     return buf.getvalue()
@@ -263,8 +264,6 @@ def send_raw(port: int, data: bytes, timeout: float = 30.0, method: str = "POST"
 def run_load(server: ServerProcess, clients: int = 8, rounds: int = 4, good_per_hostile: int = 2) -> dict:
     """Each client, ``rounds`` times: every hostile request (in a rotated order), each followed by
     ``good_per_hostile`` good npz requests (``DetectionClient``); all of them concurrently."""
-    from clon.runtime.client import DetectionClient
-
     body = good_npz()
     base = server.vm()
     hostile = hostile_requests()
@@ -342,8 +341,6 @@ def attack(mode: str, port: int, seconds: float) -> dict:
     """The hostile peer (run in its own process: its CPU and GIL are not the good clients'). Holds
     ``ATTACKS[mode][0]`` connections to 127.0.0.1:``port`` for ``seconds``; one the server closes or
     answers is reopened at once (at most ``ATTACK_MAX_CONNECTS_PER_S``). Returns its counts."""
-    import signal
-
     n = ATTACKS[mode][0]
     first, trickle = {"slow-body": (raw_request("POST", "/detect", {"Content-Type": "image/png", "Content-Length": str(SLOW_BODY_DECLARED)}), b"\x89"),
                       "slow-headers": (b"POST /detect HTTP/1.1\r\n", b"X")}.get(mode, (b"", b""))
@@ -413,8 +410,6 @@ def good_client(url: str, body: bytes, seconds: float, interval: float, offset: 
     """A prompt client with a frame every ``interval`` s for ``seconds`` (a camera loop): one
     ``DetectionClient`` request per slot; a slot that passed while the previous request was still
     waiting is a missed frame, counted as failed. Returns (latency s, "200" or why not) per slot."""
-    from clon.runtime.client import DetectionClient
-
     dc = DetectionClient(url, timeout=timeout)
     out, start = [], time.monotonic() + offset
     for i in range(int(round(seconds / interval))):
@@ -498,8 +493,6 @@ def availability(bundle: str | os.PathLike, modes=tuple(ATTACKS), seconds: float
                  interval: float = 0.5, server_module: str | None = None) -> dict:
     """Every mode on one server process with ``clon serve``'s default limits (baseline and attacks share
     the machine's noise); the goal per attack: >= 95 % answered, p95 <= 2x the no-attack p95."""
-    from clon.benchmarks.latency.machine import machine_info
-
     with ServerProcess(bundle, limits={}, server_module=server_module) as server:
         run_attack(server, "none", seconds=2.0, clients=1, interval=0.2)  # warm-up: first inference, imports
         runs = [run_attack(server, m, seconds, clients, interval) for m in modes]
@@ -545,8 +538,6 @@ def availability_markdown(out: dict) -> str:
 
 
 def _main_availability(args) -> int:
-    from clon.fileio import check_output_dir, write_json_atomic, write_text_atomic
-
     modes = tuple(m.strip() for m in args.modes.split(","))
     bad = [m for m in modes if m not in ATTACKS]
     if bad:

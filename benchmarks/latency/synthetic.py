@@ -7,8 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.artifacts.manifest import GENERIC_OBJECT_ID
-from clon.benchmarks.latency.constants import GENERIC_PROMPTS, IMAGE_HW, N_VIEWS, RANDOM_NOTE, BenchError
+from clon.artifacts.manifest import GENERIC_OBJECT_ID, GENERIC_PROMPTS, ObjectEntry
+from clon.benchmarks.latency.constants import IMAGE_HW, N_VIEWS, RANDOM_NOTE, BenchError
+from clon.export.pack import cue_record, prompt_rows, write_packed
+from clon.export.toy_bundle import synthetic_object_arrays
+from clon.runtime.sessions import make_session
+from clon.runtime.text_encoder import TextEncoder
 
 
 def synthetic_scene(hw=IMAGE_HW, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -50,51 +54,11 @@ def synthetic_memory(n_objects: int) -> list[tuple[str, list[str]]]:
 
 def synthetic_prompts(memory: list[tuple[str, list[str]]]) -> list:
     """Generic prompts first, then each object's phrases: the first C objects' prompts form a prefix."""
-    from clon.export.pack import prompt_rows
-
     return prompt_rows(GENERIC_PROMPTS, [(i + 1, phrases) for i, (_, phrases) in enumerate(memory)])
-
-
-def _random_rotations(n: int, rng) -> np.ndarray:
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
-
-
-def synthetic_object_arrays(n_objects: int, dim: int, n_patches: int, seed: int = 0, n_views: int = N_VIEWS,
-                            n_points: int = 2048) -> dict[str, np.ndarray]:
-    """Template descriptors, poses and geometry of the right shapes and dtypes (random values).
-
-    The benchmark does not render and describe 42 templates per object (33 x 42 ViT-L passes would
-    take longer than the benchmark): scoring cost depends only on these shapes, not on the values.
-    """
-    rng = np.random.default_rng(seed)
-    c, v = int(n_objects), int(n_views)
-    sizes = rng.uniform(30, 180, (c, 3))
-    pts = (rng.uniform(-0.5, 0.5, (c, n_points, 3)) * sizes[:, None, :]).astype(np.float32)
-    return {
-        "template_cls": rng.normal(size=(c, v, dim)).astype(np.float32),
-        "template_patches": rng.normal(size=(c, v, n_patches, dim)).astype(np.float16),
-        "template_patch_valid": (rng.uniform(size=(c, v, n_patches)) < 0.6).astype(np.uint8),
-        "template_R": _random_rotations(c * v, rng).reshape(c, v, 3, 3),
-        "template_t_mm": np.tile(np.array([0.0, 0.0, 400.0]), (c, v, 1)),
-        "model_points_mm": pts,
-        "bbox_size_mm": sizes,
-        "diameter_mm": np.linalg.norm(sizes, axis=1),
-    }
 
 
 def _prompt_features(graph_text: Path, tokenizer_path: Path, texts: list[str], session_options) -> tuple[np.ndarray, np.ndarray]:
     """Prompt text features through the bundle's own text graph (runtime TextEncoder when present)."""
-    from clon.runtime.sessions import make_session
-
-    from clon.runtime.text_encoder import TextEncoder
-
     return TextEncoder(make_session(graph_text, session_options), tokenizer_path).embed(texts)
 
 
@@ -102,15 +66,13 @@ def write_bench_bundle(out_path: Path, graphs: dict[str, Path], tokenizer_path: 
                        preprocessing: dict, precision: str, seed: int = 0, session_options=None) -> Path:
     """A bundle for ``n_objects`` synthetic objects over exported graphs (same manifest/arrays contract
     as ``pack_bundle``; template descriptors are random, see :func:`synthetic_object_arrays`)."""
-    from clon.artifacts.manifest import ObjectEntry
-    from clon.export.pack import cue_record, write_packed
-    from clon.runtime import cues
+    from clon.artifacts import cue_weights as cues
 
     memory = synthetic_memory(n_objects)
     prompts = synthetic_prompts(memory)
     dim = int(model_info["dinov3"]["hidden_size"])
     grid = int(preprocessing["dinov3"]["size"]) // int(preprocessing["dinov3"]["patch"])
-    arrays = synthetic_object_arrays(n_objects, dim, grid * grid, seed)
+    arrays = synthetic_object_arrays(n_objects, dim, grid * grid, seed, n_views=N_VIEWS)
     features, mask = _prompt_features(graphs["sam3_text"], tokenizer_path, [p.text for p in prompts], session_options)
     arrays["prompt_features"] = np.asarray(features, np.float32)
     arrays["prompt_mask"] = np.asarray(mask, np.int64)

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from clon.runtime.config import SAM3_SCORE_THRESHOLD
 from clon.runtime.threshold_calibration import calibrated_threshold
 
 
@@ -18,4 +19,4 @@ def calibrate(proposer, rgb: np.ndarray, n_prompts: int, kept_per_prompt: float,
     thr = calibrated_threshold(scores, kept_per_prompt)
     return {"threshold": thr, "kept_per_prompt": float(kept_per_prompt), "prompts": int(len(ids)),
             "score_quantiles": {q: float(np.quantile(scores, q)) for q in (0.5, 0.9, 0.99, 1.0)},
-            "above_0.5": int((scores > 0.5).sum()), "seconds": time.perf_counter() - t0}
+            "above_0.5": int((scores > SAM3_SCORE_THRESHOLD).sum()), "seconds": time.perf_counter() - t0}

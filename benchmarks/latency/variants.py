@@ -1,4 +1,12 @@
-"""The runtime pieces of each path (built inside its worker process), and the floor's network-only pass."""
+"""The runtime pieces of each benchmark path, built inside its worker process, and the floor's network-only pass.
+
+A "path" is one execution variant of the same detection pipeline on the same bundle and image
+(``constants.PATH_KINDS``): ``clon`` (the torch-free runtime on onnxruntime), ``openvino`` (the same graphs on
+OpenVINO), ``torch`` (the clon orchestration with each ONNX graph replaced by the torch module it was exported
+from), ``reference`` / ``reference-eager`` (transformers' ``Sam3Model.forward`` once per prompt, sdpa or eager
+attention; ``reference_torch``) and ``floor`` (the clon graphs' network calls alone, the lower bound of any
+pipeline around them). The rows differ only in what executes the pipeline, so their ratios measure it.
+"""
 
 from __future__ import annotations
 
@@ -9,11 +17,14 @@ import numpy as np
 
 from clon.benchmarks.latency.constants import STAGES, BenchError
 from clon.benchmarks.latency.stats import network_seconds
+from clon.runtime.descriptors import DescriptorExtractor
+from clon.runtime.preprocess import preprocess
+from clon.runtime.proposals import Sam3Proposer, query_scores
+from clon.runtime.sessions import SessionOptions
+from clon.runtime.text_encoder import TOKENIZER_MEMBER, load_tokenizer
 
 
 def session_options(spec: dict):
-    from clon.runtime.sessions import SessionOptions
-
     return SessionOptions(providers=tuple(spec.get("providers") or ("cpu",)), threads=spec.get("threads"),
                           engine=spec.get("engine") or "onnxruntime", compute=spec.get("compute") or "auto")
 
@@ -51,17 +62,12 @@ def _load_torch_models(spec: dict, need_dinov3: bool = True):
 
 def _sam3_preprocess(bundle):
     """The runtime's SAM 3 image preprocessing as ``rgb -> pixel_values [1,3,S,S]``."""
-    from clon.runtime.preprocess import preprocess
-
     prep = bundle.manifest.sam3
     return lambda rgb: preprocess(rgb, prep)
 
 
 def build_path(spec: dict, bundle):
     """(proposer, descriptor extractor, extra objects to keep alive) for one path."""
-    from clon.runtime.descriptors import DescriptorExtractor
-    from clon.runtime.proposals import Sam3Proposer
-
     kind = spec["path"]
     options = session_options(spec)
     if kind == "clon":
@@ -83,7 +89,6 @@ def build_path(spec: dict, bundle):
                                 arrays["prompt_features"], arrays["prompt_mask"], bundle.manifest.sam3)
         return proposer, descriptor, (sam3, dino)
     texts = [p.text for p in bundle.manifest.prompts]
-    from clon.runtime.text_encoder import TOKENIZER_MEMBER, load_tokenizer
 
     tokenizer = load_tokenizer(bundle.member_bytes(TOKENIZER_MEMBER))
     proposer = ReferenceSam3Proposer(sam3.model, tokenizer, texts, _sam3_preprocess(bundle), spec.get("reference_prompts"))
@@ -92,9 +97,6 @@ def build_path(spec: dict, bundle):
 
 def floor_pass(proposer, descriptor, rgb, n_prompts: int, score_threshold: float, crops: np.ndarray) -> dict:
     """Network calls only (the proposer's own session calls), summed per stage."""
-    from clon.runtime.proposals import query_scores
-    from clon.runtime.preprocess import preprocess
-
     stages = {k: 0.0 for k in STAGES}
     pixels = preprocess(rgb, proposer.prep)  # not network work: outside the floor
     t0 = time.perf_counter()

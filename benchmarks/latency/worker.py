@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from clon.artifacts.bundle import read_bundle
 from clon.benchmarks.latency.threshold import calibrate
 from clon.benchmarks.latency.constants import IMAGE_HW, KEPT_PER_PROMPT, STAGES, prompts_for
 from clon.benchmarks.latency.machine import gpu_memory_gb, peak_rss_gb, reset_peak_rss, rss_gb
@@ -15,6 +16,9 @@ from clon.benchmarks.latency.variants import session_options, build_path, floor_
 from clon.benchmarks.latency.progress import progress
 from clon.benchmarks.latency.stats import non_network_share, summarise
 from clon.benchmarks.latency.synthetic import subset_bundle, synthetic_scene
+from clon.runtime.descriptors import DescriptorExtractor
+from clon.runtime.detector import Detector, DetectorConfig
+from clon.runtime.proposals import Sam3Proposer
 
 
 def _stage_dict(timings: dict) -> dict:
@@ -87,8 +91,6 @@ def _aggregate(samples: list[dict]) -> dict:
 
 def run_worker(spec: dict) -> dict:
     """Run one path over all sizes; returns its rows (called in a fresh process by :func:`run_bench`)."""
-    from clon.artifacts.bundle import read_bundle
-
     t_load = time.perf_counter()
     rss_start = rss_gb()
     bundle = read_bundle(spec["bundle"], cache_dir=spec.get("cache_dir"))
@@ -98,7 +100,6 @@ def run_worker(spec: dict) -> dict:
         rows = run_floor(spec, bundle, rgb, reset_ok)
         return {"spec": spec, "rows": rows, "load_s": time.perf_counter() - t_load, "rss_start_gb": rss_start,
                 "decoder_memory": decoder_memory_probe(bundle, rgb, spec) if reset_ok else None, "peak_method": "VmHWM reset per image" if reset_ok else "ru_maxrss (process peak)"}
-    from clon.runtime.detector import Detector, DetectorConfig
 
     proposer, descriptor, keep_alive = build_path(spec, bundle)
     load_s = time.perf_counter() - t_load
@@ -143,9 +144,6 @@ def run_floor(spec: dict, bundle, rgb: np.ndarray, reset_ok: bool) -> list[dict]
     one vision pass + P decoder passes of ONE prompt each + one mask-head call on the kept queries +
     one DINOv3 batch of N crops (N = the clon path's proposals after NMS at that size).
     """
-    from clon.runtime.descriptors import DescriptorExtractor
-    from clon.runtime.proposals import Sam3Proposer
-
     options = session_options(spec)
     proposer = Sam3Proposer.from_bundle(bundle, options)
     descriptor = DescriptorExtractor.from_bundle(bundle, options)

@@ -1,129 +1,54 @@
 """The SO-101's Feetech bus on ``scservo_sdk``: ping/scan, read/write, sync read/write, torque, config.
 
-Every communication failure becomes a named ``BusError`` that says which port/motor/register failed
-and what was expected, so a loose cable reads as "motor 'elbow_flex' (id 3) did not answer", never
-as a numpy error or a silently zero position. A failing serial port (adapter unplugged: pyserial's
-``SerialException``, ``OSError``, ``termios.error``) becomes ``PortLostError`` after the bus has tried to
-turn torque off on every motor it can still reach, and the message says plainly which motors it could
-not confirm. Every Goal_Position write is checked against the arm's calibration first (the servos' own
-limit registers may be at factory values, 0..4095), and speed/acceleration caps against the STS3215's
-register ranges.
+Every communication failure becomes a named ``BusError`` (``errors``) that says which port/motor/register
+failed; a failing serial port becomes ``PortLostError`` (``port``) after the bus has tried to turn torque off
+on every motor it can still reach, and the message says plainly which motors it could not confirm. Every
+Goal_Position write is checked against the arm's calibration first (the servos' own limit registers may be
+at factory values, 0..4095), and speed/acceleration caps against the STS3215's register ranges.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
-import termios
 import time
 from collections.abc import Iterable
 
-import serial
 import scservo_sdk as scs
+import serial
 
-from clon.errors import ClonError
-from clon.robot.motor_calibration import Calibration, CalibrationRangeError
 from clon.robot.feetech.control_table import (
     BAUDRATES,
     CONTROL_TABLE,
     DEFAULT_BAUDRATE,
-    ERRBIT_ANGLE,
-    ERRBIT_OVERCURRENT,
-    ERRBIT_OVERHEAT,
-    ERRBIT_OVERLOAD,
-    ERRBIT_VOLTAGE,
-    MODEL_STS3215,
     MOTION_REGISTER_RANGES,
-    PROTOCOL_VERSION,
     Motor,
     RegisterValueError,
     check_motion_register,
     decode_register,
     encode_register,
 )
+from clon.robot.feetech.errors import (
+    BaudrateError,
+    BusError,
+    ChecksumError,
+    MotorHardwareError,
+    MotorMismatchError,
+    MotorNotRespondingError,
+    PortBusyError,
+    PortLostError,
+    PortNotFoundError,
+    TorqueOffError,
+    check_error_byte,
+    describe_fault,
+    torque_report,
+)
+from clon.robot.feetech.port import PacketHandler, Port, broadcast_ping_packet, collect, collect_status, parse_pings
+from clon.robot.motor_calibration import Calibration, CalibrationRangeError
 from clon.robot.so101 import LEROBOT_BUS_CONFIG, LEROBOT_GRIPPER_CONFIG, SO101_MOTORS
 
-# What pyserial/termios raise when the port goes away mid-use: read/write give SerialException (an
-# OSError) "[Errno 5] Input/output error", flush/tcdrain give termios.error, a closed handle ValueError.
-_SERIAL_FAULTS = (OSError, termios.error, serial.SerialException, ValueError)
 # What the SDK's packet parser raises on a malformed status packet it did not reject (short params).
 _PARSE_FAULTS = (IndexError, KeyError, TypeError, ValueError)
-
-
-class BusError(ClonError):
-    """Base of every servo-bus failure. ``unconfirmed``: set once the bus itself has tried torque off after
-    this error (the motors it could not confirm; ``[]`` = all confirmed); None = no torque-off attempted."""
-
-    unconfirmed: list[str] | None = None
-
-
-class PortNotFoundError(BusError):
-    pass
-
-
-class PortBusyError(BusError):
-    pass
-
-
-class BaudrateError(BusError):
-    """No motor answers at the configured baud rate."""
-
-
-class MotorNotRespondingError(BusError):
-    pass
-
-
-class ChecksumError(BusError):
-    """A status packet arrived corrupt (noise, wrong baud rate, a failing motor)."""
-
-
-class MotorHardwareError(BusError):
-    """A motor reported an error bit (voltage, angle, overheat, over-current, overload)."""
-
-
-class MotorOverloadError(MotorHardwareError):
-    pass
-
-
-class MotorMismatchError(BusError):
-    """The motors found are not the arm that was expected (missing ids, another model)."""
-
-
-class PortLostError(BusError):
-    """The serial port failed mid-use (unplugged, I/O error, timeout); ``unconfirmed`` lists the motors whose
-    torque-off could not be confirmed afterwards (None: no torque-off attempted yet)."""
-
-    def __init__(self, message: str, unconfirmed: list[str] | None = None) -> None:
-        super().__init__(message)
-        self.unconfirmed = unconfirmed
-
-
-class TorqueOffError(BusError):
-    """Torque could not be confirmed off on some motors: the arm may still be driven."""
-
-
-def torque_report(unconfirmed: Iterable[str], motors: dict[str, Motor]) -> str:
-    """What a person must know after a stop: torque is confirmed off, or which motors to cut power to."""
-    names = list(unconfirmed)
-    if not names:
-        return "torque off confirmed on all motors"
-    ids = ",".join(str(motors[n].id) if n in motors else n for n in names)
-    return f"could not confirm torque off on motors {ids} ({', '.join(names)}): CUT THE ARM'S POWER"
-
-
-def _describe(exc: BaseException) -> str:
-    if isinstance(exc, termios.error) and len(exc.args) == 2:
-        return f"termios.error [Errno {exc.args[0]}] {exc.args[1]}"
-    return f"{type(exc).__name__}: {exc}"
-
-
-_ERROR_BITS = (
-    (ERRBIT_OVERLOAD, "overload"),
-    (ERRBIT_OVERHEAT, "overheat"),
-    (ERRBIT_OVERCURRENT, "over-current"),
-    (ERRBIT_VOLTAGE, "input voltage"),
-    (ERRBIT_ANGLE, "angle sensor"),
-)
 
 
 def _encoded(register: str, name: str, value: int) -> int:
@@ -132,83 +57,6 @@ def _encoded(register: str, name: str, value: int) -> int:
         return encode_register(register, value)
     except ValueError as exc:
         raise RegisterValueError(f"motor {name!r}: {register}={value} cannot be written: {exc}") from None
-
-
-class _Port(scs.PortHandler):
-    """PortHandler that locks the port exclusively and can wait longer than the SDK's 34 ms."""
-
-    WRITE_TIMEOUT_S = 1.0  # an adapter that stops draining must not hang the driver with torque on
-
-    def __init__(self, port_name: str, min_timeout_ms: float = 0.0) -> None:
-        super().__init__(port_name)
-        self.min_timeout_ms = float(min_timeout_ms)
-        self.lost = False
-
-    def setupPort(self, cflag_baud):  # noqa: N802 (SDK name)
-        if self.is_open:
-            self.closePort()
-        self.ser = serial.Serial(
-            port=self.port_name, baudrate=self.baudrate, bytesize=serial.EIGHTBITS, timeout=0, exclusive=True,
-            write_timeout=self.WRITE_TIMEOUT_S,
-        )
-        self.is_open = True
-        self.lost = False
-        self.ser.reset_input_buffer()
-        self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
-        return True
-
-    def closePort(self):  # noqa: N802
-        with contextlib.suppress(Exception):
-            if self.ser is not None:
-                self.ser.close()
-        self.is_open = False
-
-    def _io(self, op: str, *args):
-        """Every byte to/from the port goes through here: a serial fault becomes ``PortLostError``."""
-        if self.ser is None or not self.is_open:
-            self.is_using = False
-            raise PortLostError(f"serial port {self.port_name!r} is not open ({op})")
-        try:
-            attr = getattr(self.ser, op)
-            return attr(*args) if callable(attr) else attr
-        except _SERIAL_FAULTS as exc:
-            self.is_using = False  # the SDK would otherwise answer COMM_PORT_BUSY forever after
-            self.lost = True
-            raise PortLostError(f"serial port {self.port_name!r} failed ({op}): {_describe(exc)}") from None
-
-    def readPort(self, length):  # noqa: N802
-        return self._io("read", length)
-
-    def writePort(self, packet):  # noqa: N802
-        return self._io("write", bytes(packet))
-
-    def getBytesAvailable(self):  # noqa: N802
-        return self._io("in_waiting")
-
-    def clearPort(self):  # noqa: N802
-        # The SDK only flushes output; leftover replies (after a timeout or a corrupt packet) would be read
-        # as the answer to the next instruction, so drop pending input before every transmission too.
-        self._io("flush")
-        self._io("reset_input_buffer")
-
-    def setPacketTimeout(self, packet_length):  # noqa: N802
-        super().setPacketTimeout(packet_length)
-        self.packet_timeout = max(self.packet_timeout, self.min_timeout_ms)
-
-
-class _PacketHandler(scs.protocol_packet_handler):
-    """The SDK's packet handler, remembering the last status packet: the SDK slices a read's data without
-    checking the packet's LENGTH, so a reply with too few params would hand its checksum over as data."""
-
-    def __init__(self) -> None:
-        scs.SCS_SETEND(PROTOCOL_VERSION)  # what scs.PacketHandler(PROTOCOL_VERSION) does before constructing
-        super().__init__()
-        self.last_rx: list[int] | None = None
-
-    def rxPacket(self, port):  # noqa: N802 (SDK name)
-        packet, result = super().rxPacket(port)
-        self.last_rx = packet
-        return packet, result
 
 
 class FeetechBus:
@@ -239,8 +87,8 @@ class FeetechBus:
         self.failure_counts: dict[str, int] = {n: 0 for n in self.motors}  # operations that used every retry
         self.calibration = calibration
         self.clamp_goals = bool(clamp_goals)
-        self._port = _Port(port, min_timeout_ms)
-        self._ph = _PacketHandler()
+        self._port = Port(port, min_timeout_ms)
+        self._ph = PacketHandler()
         self.connected = False
         self._stopping = False  # inside torque_off_all: a port fault there must not start another one
 
@@ -384,7 +232,7 @@ class FeetechBus:
         except _PARSE_FAULTS as exc:
             self._port.is_using = False
             raise ChecksumError(
-                f"motor {m.name!r} (id {m.id}) sent a malformed status packet ({what}): {_describe(exc)}"
+                f"motor {m.name!r} (id {m.id}) sent a malformed status packet ({what}): {describe_fault(exc)}"
             ) from None
 
     def _goal(self, name: str, value: object) -> int:
@@ -437,15 +285,7 @@ class FeetechBus:
             )
         if result != scs.COMM_SUCCESS:
             raise BusError(f"motor {m.name!r} (id {m.id}): {what} failed: {self._ph.getTxRxResult(result)}")
-        self._check_error_byte(m, what, error)
-
-    @staticmethod
-    def _check_error_byte(m: Motor, what: str, error: int) -> None:
-        if not error:
-            return
-        bits = [label for bit, label in _ERROR_BITS if error & bit]
-        cls = MotorOverloadError if error & ERRBIT_OVERLOAD else MotorHardwareError
-        raise cls(f"motor {m.name!r} (id {m.id}) reports {', '.join(bits) or hex(error)} error ({what})")
+        check_error_byte(m, what, error)
 
     def _retry(self, fn, name: str | None = None, attempts: int | None = None, prior: int = 0):
         """``fn`` tried up to ``attempts`` (default 1 + retries) times while the status packet is missing or
@@ -468,6 +308,7 @@ class FeetechBus:
             last = type(last)(f"{last} (after {attempts + prior} attempts)")
         raise last
 
+    # ---- ping and scan ---------------------------------------------------------------------------
     def ping(self, motor: str | int, check_error_bits: bool = True) -> int | None:
         """Model number of the motor, or None if nothing answers; with ``check_error_bits`` an error bit in the
         reply raises ``MotorHardwareError``."""
@@ -487,33 +328,7 @@ class FeetechBus:
 
     def broadcast_ping(self, wait_s: float = 0.05) -> dict[int, int]:
         """Ping id 0xFE and collect every status packet: {id: error byte}. No model numbers (protocol 0)."""
-        pkt = [0xFF, 0xFF, scs.BROADCAST_ID, 2, scs.INST_PING, 0]
-        pkt[-1] = (~sum(pkt[2:-1])) & 0xFF
-        return self._op("broadcast ping", lambda: self._parse_pings(self._collect(bytes(pkt), wait_s)))
-
-    def _collect(self, pkt: bytes, wait_s: float) -> bytearray:
-        self._port.clearPort()
-        self._port.writePort(pkt)
-        deadline = time.monotonic() + wait_s
-        data = bytearray()
-        while time.monotonic() < deadline:
-            data += self._port.readPort(256)
-            time.sleep(0.002)
-        return data
-
-    @staticmethod
-    def _parse_pings(data: bytes) -> dict[int, int]:
-        found: dict[int, int] = {}
-        i = 0
-        while i + 6 <= len(data):
-            if data[i] == 0xFF and data[i + 1] == 0xFF and data[i + 3] == 2:
-                body = data[i + 2 : i + 5]
-                if (~sum(body)) & 0xFF == data[i + 5]:
-                    found[data[i + 2]] = data[i + 4]
-                    i += 6
-                    continue
-            i += 1
-        return found
+        return self._op("broadcast ping", lambda: parse_pings(collect(self._port, broadcast_ping_packet(), wait_s)))
 
     def scan(self) -> dict[int, int]:
         """All motors on the bus: {id: model number}."""
@@ -525,6 +340,7 @@ class FeetechBus:
                 out[mid] = model
         return out
 
+    # ---- register read and write -----------------------------------------------------------------
     def read(self, register: str, motor: str | int, check_error_bits: bool = True) -> int:
         m = self._motor(motor)
         return self._op(f"read {register} of {m.name!r}", lambda: self._read_retrying(register, m, check_error_bits))
@@ -578,7 +394,7 @@ class FeetechBus:
             result = self._ph.syncReadTx(self._port, addr, size, ids, len(ids))
             if result != scs.COMM_SUCCESS:
                 raise BusError(f"sync read {register} failed to send: {self._ph.getTxRxResult(result)}")
-            got, garbled = self._collect_status(set(ids))
+            got, garbled = collect_status(self._port, set(ids))
             out: dict[str, int] = {}
             failed: list[tuple[Motor, BusError]] = []
             for m in ms:
@@ -589,7 +405,7 @@ class FeetechBus:
                     continue
                 error, params = got[m.id]
                 if check_error_bits:
-                    self._check_error_byte(m, f"sync read {register}", error)
+                    check_error_byte(m, f"sync read {register}", error)
                 if len(params) != size:
                     failed.append((m, ChecksumError(
                         f"motor {m.name!r} (id {m.id}) sent {len(params)} of {size} byte(s) for {register}")))
@@ -606,47 +422,6 @@ class FeetechBus:
             return {m.name: out[m.name] for m in ms}
 
         return self._op(f"sync read {register}", run)
-
-    def _collect_status(self, ids: set[int]) -> tuple[dict[int, tuple[int, list[int]]], set[int]]:
-        """Status packets after a SYNC_READ until every id answered or the packet timeout: {id: (error, params)}
-        and the ids whose packet arrived corrupt. Parsed here rather than with the SDK's ``readRx``, which skips
-        the packets of other ids while looking for one that was lost, so one lost packet would cost the whole
-        group (Feetech protocol 0 status packet: FF FF ID LEN ERR PARAM.. CHK, CHK = ~(ID+LEN+ERR+PARAMS))."""
-        got: dict[int, tuple[int, list[int]]] = {}
-        garbled: set[int] = set()
-        buf: list[int] = []
-        while len(got) < len(ids):
-            chunk = self._port.readPort(256)
-            if not chunk:
-                time.sleep(0.0002)  # the SDK spins here; leave the CPU to the motors' side of the link
-            buf.extend(chunk)
-            while True:
-                start = next((i for i in range(len(buf) - 1) if buf[i] == 0xFF and buf[i + 1] == 0xFF), -1)
-                if start < 0:
-                    del buf[: max(len(buf) - 1, 0)]
-                    break
-                del buf[:start]
-                if len(buf) < 4:
-                    break
-                total = buf[3] + 4
-                if buf[3] < 2 or buf[2] > 0xFD:  # not a status packet header: resynchronise
-                    del buf[:1]
-                    continue
-                if len(buf) < total:
-                    break
-                pkt, rest = buf[:total], buf[total:]
-                if (~sum(pkt[2:-1])) & 0xFF != pkt[-1]:
-                    garbled.add(pkt[2])
-                    del buf[:2]
-                    continue
-                if pkt[2] in ids:
-                    got[pkt[2]] = (pkt[4], pkt[5:-1])
-                    garbled.discard(pkt[2])
-                buf = rest
-            if len(got) < len(ids) and self._port.isPacketTimeout():
-                break
-        self._port.is_using = False
-        return got, garbled
 
     def sync_write(self, register: str, values: dict[str, int]) -> None:
         """One SYNC_WRITE (broadcast, no status packets). Every value is checked before anything is sent."""
@@ -742,19 +517,4 @@ class FeetechBus:
                     self.write(register, name, value)
 
 
-__all__ = [
-    "BusError",
-    "PortNotFoundError",
-    "PortBusyError",
-    "BaudrateError",
-    "MotorNotRespondingError",
-    "ChecksumError",
-    "MotorHardwareError",
-    "MotorOverloadError",
-    "MotorMismatchError",
-    "PortLostError",
-    "TorqueOffError",
-    "torque_report",
-    "FeetechBus",
-    "MODEL_STS3215",
-]
+__all__ = ["FeetechBus"]

@@ -126,6 +126,14 @@ ERRBIT_ANGLE = 2
 ERRBIT_OVERHEAT = 4
 ERRBIT_OVERCURRENT = 8
 ERRBIT_OVERLOAD = 32
+# Their names, in the order a message gives them (the one that stops the arm first).
+ERROR_BITS = (
+    (ERRBIT_OVERLOAD, "overload"),
+    (ERRBIT_OVERHEAT, "overheat"),
+    (ERRBIT_OVERCURRENT, "over-current"),
+    (ERRBIT_VOLTAGE, "input voltage"),
+    (ERRBIT_ANGLE, "angle sensor"),
+)
 
 # Factory defaults of one STS3215 as shipped (only the registers the code reads matter).
 FACTORY_DEFAULTS: dict[str, int] = {

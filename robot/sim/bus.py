@@ -1,7 +1,7 @@
 """A simulated STS3215 bus on a pseudo-terminal, speaking the real Feetech protocol 0.
 
 The real ``scservo_sdk`` (which opens the port with pyserial) talks to it unchanged, so the bus code,
-the calibration procedure and pick-and-place run end to end without hardware. Each motor keeps its
+the motor calibration procedure and pick-and-place run end to end without hardware. Each motor keeps its
 control table in memory; goals are approached at a finite speed; faults can be injected (a silent
 motor, corrupt checksums, the overload bit), immediately or after a number of goal writes so that a
 fault can strike mid-motion. The motors' state lives as long as the ``SimBus`` (for ``clon robot
@@ -30,6 +30,7 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from clon.robot.feetech.bus import FeetechBus
 from clon.robot.feetech.control_table import (
     CONTROL_TABLE,
     DEFAULT_BAUDRATE,
@@ -41,6 +42,7 @@ from clon.robot.feetech.control_table import (
     decode_register,
     encode_register,
 )
+from clon.robot.motor_calibration import write_to_bus
 from clon.robot.so101 import SO101_MOTORS
 
 INST_PING, INST_READ, INST_WRITE, INST_SYNC_READ, INST_SYNC_WRITE = 1, 2, 3, 0x82, 0x83
@@ -163,9 +165,6 @@ class SimBus:
     def calibrated_bus(self, calibration, **bus_options):
         """A ``FeetechBus`` connected to this simulator with ``calibration`` written to its motors, as
         ``clon robot calibrate --write-calibration`` leaves a real arm (the pre-flight check compares them)."""
-        from clon.robot.feetech.bus import FeetechBus
-        from clon.robot.motor_calibration import write_to_bus
-
         bus = FeetechBus(self.port, calibration=calibration, **bus_options)
         bus.connect()
         write_to_bus(calibration, bus)

@@ -17,6 +17,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from clon.errors import ClonError
@@ -81,8 +82,6 @@ def board_texture(layout: MarkerLayout = DEFAULT_LAYOUT, ppm: float = BOARD_PPM,
     """A white board with the layout's markers (OpenCV aruco ``generateImageMarker``) as seen from above:
     columns along table +x, row 0 at the board's +y edge. Returns the grey image and its table extent
     (x0, y0, x1, y1) in m."""
-    import cv2
-
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, layout.dictionary))
     xs = [p[0] for p in layout.markers.values()]
     ys = [p[1] for p in layout.markers.values()]
@@ -144,7 +143,6 @@ class MujocoTableScene:
 
     # ---- building --------------------------------------------------------------------------------
     def _build(self):
-        import cv2
         mujoco = import_mujoco()
 
         spec = mujoco.MjSpec.from_file(str(so101_mjcf(scene=True)))

@@ -17,8 +17,28 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from clon.errors import ClonError
+from clon.robot.feetech.errors import BusError, MotorOverloadError
+from clon.robot.grasp import DepthError, GraspMaskError
+from clon.robot.kinematics import UnreachableError
 from clon.robot.motor_calibration import Calibration
-from clon.robot.pick import DetectionSource, PickConfig
+from clon.robot.pick import (
+    DetectionSource,
+    MotionError,
+    NoDetectionError,
+    PickConfig,
+    choose_grasp,
+    execute,
+    format_trajectory,
+    goals_for,
+    interpolate,
+    joints_from_bus,
+    locate_target,
+    plan_pick,
+    validate_config,
+)
+from clon.robot.sim.mujoco_scene import REST_POSE_DEG, MujocoTableScene
+from clon.robot.sim.physics import PhysicsSimBus
+from clon.robot.table_calibration import TableCalibration, calibrate_table
 
 MIN_LIFT_M = 0.03  # success: the object rose at least this much ...
 MAX_PLACE_ERROR_M = 0.02  # ... and came to rest this close to the place point (table plane)
@@ -73,11 +93,6 @@ FAILURE_CAUSES = ("no detection", "IK out of reach", "grasp not feasible", "over
 
 
 def _classify(exc: BaseException) -> str:
-    from clon.robot.feetech.bus import BusError, MotorOverloadError
-    from clon.robot.grasp import DepthError, GraspMaskError
-    from clon.robot.kinematics import UnreachableError
-    from clon.robot.pick import MotionError, NoDetectionError
-
     for kind, cause in ((NoDetectionError, "no detection"), (UnreachableError, "IK out of reach"),
                         ((GraspMaskError, DepthError), "grasp not feasible"), (MotorOverloadError, "overload"),
                         (MotionError, "motion timeout"), (BusError, "bus fault")):
@@ -95,12 +110,6 @@ def run_sim_pick(object_name: str, target_xy, place_xy, cal: Calibration, cfg: P
     """Stand ``object_name`` at ``target_xy`` (table m) turned by ``yaw_table_deg``, and pick it to ``place_xy``.
     ``grasp_yaw_deg`` / ``roll_deg`` / ``grasp_height`` override the mask's and the depth's choice (the pick's
     --grasp-yaw / --yaw / --grasp-height); ``link_loss`` drops status packets; ``dry_run`` only plans."""
-    from clon.robot.pick import (choose_grasp, execute, format_trajectory, goals_for, interpolate, joints_from_bus,
-                                 locate_target, plan_pick, validate_config)
-    from clon.robot.sim.mujoco_scene import REST_POSE_DEG, MujocoTableScene
-    from clon.robot.sim.physics import PhysicsSimBus
-    from clon.robot.table_calibration import calibrate_table
-
     scene = MujocoTableScene(object_name)
     oracle = None
     if detect is None:
@@ -111,54 +120,27 @@ def run_sim_pick(object_name: str, target_xy, place_xy, cal: Calibration, cfg: P
     sim = PhysicsSimBus(cal, packet_dt=PACKET_DT_S, model=scene.model, object_joint=scene.joint, start_deg=REST_POSE_DEG)
     bus = track = None
     try:
-        xyz, quat = scene.object_pose_for(target_xy, yaw_table_deg)
-        sim.place_block(xyz, quat)
-        sim.step_for(SETTLE_S)
-        z0 = float(sim.block_position()[2])
-        rgb, depth, mask = scene.render(sim.data)
-        frame_bgr = np.ascontiguousarray(rgb[..., ::-1])
+        z0, rgb, depth, mask = _settled_frame(scene, sim, target_xy, yaw_table_deg)
         if frame_out is not None:
             frame_out.update(rgb=rgb, depth=depth, mask=mask)
         if oracle is not None:
             oracle.mask = mask
-        table = calibrate_table(frame_bgr, scene.layout)
-        log(f"table calibration from the rendered ArUco board: markers {table.marker_ids}, "
-            f"rms {table.rms_error_m * 1000:.2f} mm")
+        table = _table_from_frame(scene, rgb, log)
         try:
-            xy, rec = locate_target(rgb, detect, object_name, table, min_score)
-            res.detected_xy = (float(xy[0]), float(xy[1]))
-            log(f"{object_name}: score {float(rec['score']):.3f} -> table ({xy[0]:.4f}, {xy[1]:.4f}) m; truth "
-                f"{res.truth_xy}: table-point error {np.hypot(*(np.asarray(xy) - target_xy)) * 1000:.1f} mm")
-            grasp = choose_grasp(rec, xy, rgb.shape[:2], table, scene.base, cal, grasp_yaw_deg, roll_deg, grasp_height,
-                                 depth, scene.intrinsics(), default_height=cfg.grasp_height)
-            res.notes += grasp.notes
-            for note in grasp.notes:
-                log(f"  {note}")
-            cfg.grasp_height, cfg.yaw_deg = grasp.height_m, grasp.roll_deg
-            validate_config(cfg)
+            xy, rec = _locate(res, rgb, detect, table, min_score, log)
+            _choose_grasp(res, cfg, rec, xy, rgb, depth, table, scene, cal, grasp_yaw_deg, roll_deg, grasp_height, log)
             plan = plan_pick(xy, place_xy, scene.base, cal, cfg)
-            sim.start()
-            if link_loss:
-                sim.set_link(loss=link_loss, seed=0)
-            bus = sim.calibrated_bus(cal, min_timeout_ms=200)
+            bus = _connect(sim, cal, link_loss)
             start_q, start_g = joints_from_bus(bus, cal)
             steps = interpolate(plan.waypoints, cfg, start_q, start_g)
             goals = goals_for(steps, cal)
-            labels = [s.label for s in steps]
             if dry_run:
                 log(format_trajectory(plan, steps, goals))
                 log("dry run: nothing was moved")
                 res.dry_run = True
                 return res
             track = _Tracker(sim, z0)
-
-            def step_done(i: int, phase: str) -> None:
-                track(phase)
-                if on_step is not None:
-                    on_step(i, phase)
-
-            log(f"executing {len(goals)} goals through FeetechBus on the simulated bus {sim.port}")
-            execute(bus, cal, goals, cfg, labels, step_done)
+            _execute(sim, bus, cal, cfg, steps, goals, track, on_step, log)
         except ClonError as exc:
             res.cause, res.detail = _classify(exc), str(exc)
         if track is not None:
@@ -171,6 +153,68 @@ def run_sim_pick(object_name: str, target_xy, place_xy, cal: Calibration, cfg: P
             bus.disconnect()
         sim.stop()
         scene.close()
+
+
+def _settled_frame(scene: MujocoTableScene, sim: PhysicsSimBus, target_xy, yaw_table_deg: float):
+    """The object placed and settled on the table: its resting height and the overhead RGB, depth and mask."""
+    xyz, quat = scene.object_pose_for(target_xy, yaw_table_deg)
+    sim.place_block(xyz, quat)
+    sim.step_for(SETTLE_S)
+    z0 = float(sim.block_position()[2])
+    rgb, depth, mask = scene.render(sim.data)
+    return z0, rgb, depth, mask
+
+
+def _table_from_frame(scene: MujocoTableScene, rgb: np.ndarray, log: Callable[[str], None]) -> TableCalibration:
+    """The table homography from the ArUco board in the rendered frame, as on the real arm."""
+    table = calibrate_table(np.ascontiguousarray(rgb[..., ::-1]), scene.layout)
+    log(f"table calibration from the rendered ArUco board: markers {table.marker_ids}, "
+        f"rms {table.rms_error_m * 1000:.2f} mm")
+    return table
+
+
+def _locate(res: SimPickResult, rgb: np.ndarray, detect: DetectionSource, table: TableCalibration, min_score: float,
+            log: Callable[[str], None]) -> tuple[np.ndarray, dict]:
+    """Detection: the object's table point (into ``res``) and its record, with the error against the truth."""
+    xy, rec = locate_target(rgb, detect, res.object, table, min_score)
+    res.detected_xy = (float(xy[0]), float(xy[1]))
+    log(f"{res.object}: score {float(rec['score']):.3f} -> table ({xy[0]:.4f}, {xy[1]:.4f}) m; truth "
+        f"{res.truth_xy}: table-point error {np.hypot(*(np.asarray(xy) - res.truth_xy)) * 1000:.1f} mm")
+    return xy, rec
+
+
+def _choose_grasp(res: SimPickResult, cfg: PickConfig, rec: dict, xy, rgb: np.ndarray, depth: np.ndarray,
+                  table: TableCalibration, scene: MujocoTableScene, cal: Calibration, grasp_yaw_deg: float | None,
+                  roll_deg: float | None, grasp_height: float | None, log: Callable[[str], None]) -> None:
+    """Jaw yaw from the mask and grasp height from the rendered depth (unless overridden) into ``cfg``."""
+    grasp = choose_grasp(rec, xy, rgb.shape[:2], table, scene.base, cal, grasp_yaw_deg, roll_deg, grasp_height,
+                         depth, scene.intrinsics(), default_height=cfg.grasp_height)
+    res.notes += grasp.notes
+    for note in grasp.notes:
+        log(f"  {note}")
+    cfg.grasp_height, cfg.yaw_deg = grasp.height_m, grasp.roll_deg
+    validate_config(cfg)
+
+
+def _connect(sim: PhysicsSimBus, cal: Calibration, link_loss: float):
+    """The simulator serving, its link as lossy as asked, and a ``FeetechBus`` on it with ``cal`` written."""
+    sim.start()
+    if link_loss:
+        sim.set_link(loss=link_loss, seed=0)
+    return sim.calibrated_bus(cal, min_timeout_ms=200)
+
+
+def _execute(sim: PhysicsSimBus, bus, cal: Calibration, cfg: PickConfig, steps, goals, track: "_Tracker",
+             on_step: Callable[[int, str], None] | None, log: Callable[[str], None]) -> None:
+    """Stream the goals through ``FeetechBus``, tracking the object's height after every goal."""
+
+    def step_done(i: int, phase: str) -> None:
+        track(phase)
+        if on_step is not None:
+            on_step(i, phase)
+
+    log(f"executing {len(goals)} goals through FeetechBus on the simulated bus {sim.port}")
+    execute(bus, cal, goals, cfg, [s.label for s in steps], step_done)
 
 
 class _Tracker:

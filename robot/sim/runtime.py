@@ -1,7 +1,7 @@
 """The CLON runtime on the MuJoCo frame without SAM 3: a toy bundle of the scene's objects + oracle proposals.
 
 ``toy_sim_bundle`` renders each object of ``SIM_OBJECTS`` alone from ``N_VIEWS`` viewpoints with MuJoCo (RGB,
-depth, mask, and the object's pose in the OpenCV camera frame) and packs them with ``benchmarks.toy.toy_bundle``
+depth, mask, and the object's pose in the OpenCV camera frame) and packs them with ``export.toy_bundle.toy_bundle``
 (the toy descriptor graph: random weights, colour/texture features). ``runtime_detector`` opens it as a real
 ``Detector`` whose class-agnostic proposals are the renderer's object mask plus a patch of the table (a
 distractor), so the object's *identity* and score come from the runtime's descriptor matching while the
@@ -15,7 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.artifacts.object_set import Templates
+from clon.export.toy_bundle import toy_bundle
+from clon.robot.pick import bundle_label
 from clon.robot.sim.mujoco_gl import import_mujoco
+from clon.robot.sim.mujoco_scene import MujocoTableScene, open_renderer, render_rgb_depth_mask
+from clon.runtime.descriptors import mask_boxes
+from clon.runtime.detector import Detector, DetectorConfig
+from clon.runtime.proposals import Proposals
 
 N_VIEWS = 8
 VIEW_SIZE = 160  # px, square template renders
@@ -37,10 +44,6 @@ def object_templates(object_name: str, n_views: int = N_VIEWS):
     """``Templates`` (``n_views`` renders around the object standing alone, alternately 55 and 89 deg from
     above, as the overhead camera sees it) and its model points (mm, body frame)."""
     mujoco = import_mujoco()
-
-    from clon.artifacts.object_set import Templates
-    from clon.robot.sim.mujoco_scene import MujocoTableScene, open_renderer, render_rgb_depth_mask
-
     scene = MujocoTableScene(object_name)
     model, data = scene.model, mujoco.MjData(scene.model)
     adr = model.joint(scene.joint).qposadr[0]
@@ -85,8 +88,6 @@ def object_templates(object_name: str, n_views: int = N_VIEWS):
 
 def toy_sim_bundle(out_path, names=("duck", "block"), work_dir=None, n_views: int = N_VIEWS) -> Path:
     """A toy bundle (random-weight toy descriptor graph) of the named scene objects, ids 1, 2, ..."""
-    from clon.export.toy_bundle import toy_bundle
-
     made = [object_templates(n, n_views) for n in names]
     return toy_bundle(out_path, [m[0] for m in made], list(names), list(range(1, len(names) + 1)),
                       np.stack([m[1] for m in made]), work_dir=work_dir)
@@ -101,9 +102,6 @@ class OracleProposals:
         self.mask: np.ndarray | None = None
 
     def __call__(self, rgb: np.ndarray):
-        from clon.runtime.descriptors import mask_boxes
-        from clon.runtime.proposals import Proposals
-
         h, w = rgb.shape[:2]
         patch = np.zeros((h, w), bool)
         patch[h // 2 - 25 : h // 2 + 25, w // 8 : w // 8 + 50] = True  # bare board: must not be matched as well
@@ -114,9 +112,6 @@ class OracleProposals:
 def runtime_detector(bundle_path, frame: dict):
     """(detect, label): the CLON ``Detector`` on a bundle without SAM 3 graphs, fed by ``OracleProposals``
     from ``frame["mask"]`` (``run_sim_pick`` fills ``frame`` from each render before detecting)."""
-    from clon.robot.run_pick import bundle_label
-    from clon.runtime.detector import Detector, DetectorConfig
-
     props = OracleProposals()
     det = Detector.from_bundle(str(bundle_path), DetectorConfig(tau_match=0.0), proposal_source=props)
 

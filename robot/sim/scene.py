@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from clon.robot.table_calibration import DEFAULT_LAYOUT, BaseToTable, MarkerLayout
@@ -49,8 +50,6 @@ def render_scene(target_xy=(0.20, 0.20), target_size: float = 0.035, yaw_deg: fl
                  layout: MarkerLayout = DEFAULT_LAYOUT, seed: int = 0, target_width: float | None = None) -> SimScene:
     """Draw the table in a metric top view, then warp it through the camera homography. The box is
     ``target_size`` along ``yaw_deg`` (table frame) and ``target_width`` (default: the same) across it."""
-    import cv2
-
     ppm = 1500.0  # top-view pixels per metre
     x0, y0, x1, y1 = -0.06, -0.06, 0.46, 0.36
     tw, th = int((x1 - x0) * ppm), int((y1 - y0) * ppm)
@@ -97,8 +96,6 @@ class ColourStandInDetector:
         self.tolerance = tolerance
 
     def __call__(self, rgb: np.ndarray) -> list[dict]:
-        import cv2
-
         bgr = rgb[..., ::-1].astype(int)
         mask = (np.abs(bgr - self.bgr).max(axis=2) <= self.tolerance).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)

@@ -194,7 +194,7 @@ def test_bop_depth_and_masks_must_be_the_image_size(tmp_path, sub, img, msg):
 def test_eval_and_oracle_refuse_a_mask_visib_of_the_wrong_size(tmp_path):
     """Old: the oracle raised RuntimeError('masks ... do not match the image') from inside the detector (a traceback)."""
     from clon.benchmarks.eval import evaluation as ev
-    from clon.benchmarks.eval.oracle import OracleProposals
+    from clon.benchmarks.eval.oracle import BopGtProposals
 
     root = _tiny_dataset(tmp_path / "toy")
     m = np.zeros((12, 16), np.uint8)
@@ -204,7 +204,7 @@ def test_eval_and_oracle_refuse_a_mask_visib_of_the_wrong_size(tmp_path):
     with pytest.raises(bop_dataset.BopFormatError, match=r"mask_visib/000000_000000.png: mask is 16x12 px but the image is 8x6 px"):
         ev.load_eval_set(ds, "bop19")
     with pytest.raises(bop_dataset.BopFormatError, match="mask is 16x12 px but the image is 8x6 px"):
-        OracleProposals(with_distractors=False).set_image(ds, 1, 0)
+        BopGtProposals(with_distractors=False).set_image(ds, 1, 0)
 
 
 def test_eval_cli_with_oracle_and_a_wrong_size_mask_is_one_line(tmp_path, capsys):

@@ -27,11 +27,16 @@ def test_help_imports_no_numpy(command):
     assert res.stdout.strip() == "[]"
 
 
-def test_choice_lists_match_the_studies():
-    from clon.benchmarks.eval import ablation
-    from clon.benchmarks.eval import cli as eval_cli
+def test_ablate_offers_exactly_the_studies_it_can_run(capsys):
+    from clon.benchmarks.eval.studies import STUDIES
+    from clon.cli import build_parser
 
-    assert eval_cli.STUDIES == tuple(ablation.STUDIES)
+    parser = build_parser()
+    for name in STUDIES:
+        assert parser.parse_args(["ablate", "--study", name, "--dataset", "d", "--out", "o"]).study == name
+    with pytest.raises(SystemExit):
+        parser.parse_args(["ablate", "--study", "bogus", "--dataset", "d", "--out", "o"])
+    assert "invalid choice: 'bogus'" in capsys.readouterr().err
 
 
 def test_an_unknown_prompt_set_is_refused_by_the_parser(capsys):

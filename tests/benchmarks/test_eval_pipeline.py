@@ -240,7 +240,7 @@ def test_cli_eval_oracle_run_is_titled_and_labelled_as_one(setup, tmp_path, caps
     assert cli.main(argv) == 0
     scores = json.loads((out / "scores_clon_prim.json").read_text())
     assert scores["oracle"] is True and scores["random_weights"] is False
-    assert scores["labels"] == [ev.ORACLE_LABEL] and scores["title"].startswith("oracle proposals on prim")
+    assert scores["labels"] == [ev.ORACLE_PROPOSALS_LABEL] and scores["title"].startswith("oracle proposals on prim")
     md = (out / "scores_clon_prim.md").read_text()
     assert md.startswith("# oracle proposals on prim") and "# clon on prim" not in md and "**oracle proposals**" in md
     assert "random weights" not in md
@@ -251,7 +251,7 @@ def test_cli_eval_oracle_run_is_titled_and_labelled_as_one(setup, tmp_path, caps
     capsys.readouterr()
     assert cli.main(argv + ["--restart"]) == 0
     scores = json.loads((out / "scores_clon_prim.json").read_text())
-    assert scores["random_weights"] is True and scores["labels"] == [ev.ORACLE_LABEL, ev.RANDOM_WEIGHTS_LABEL]
+    assert scores["random_weights"] is True and scores["labels"] == [ev.ORACLE_PROPOSALS_LABEL, ev.RANDOM_WEIGHTS_LABEL]
     assert "**random weights**" in (out / "scores_clon_prim.md").read_text()
 
 
@@ -300,13 +300,13 @@ def test_cli_eval_writes_a_sidecar_so_its_results_keep_their_labels(setup, tmp_p
     again = tmp_path / "again"
     assert cli.main(["eval", "--dataset", str(setup["ds_dir"]), "--results", str(res), "--out", str(again), "--quiet"]) == 0
     scores = json.loads((again / "scores_clon_prim.json").read_text())
-    assert scores["oracle"] is True and scores["labels"] == [ev.ORACLE_LABEL] and "warning" not in capsys.readouterr().err
+    assert scores["oracle"] is True and scores["labels"] == [ev.ORACLE_PROPOSALS_LABEL] and "warning" not in capsys.readouterr().err
 
 
 def test_report_png_title_carries_the_labels():
     rep = ev.EvalReport("prim", "clon", 1, None, None, [], {"bbox_type": "amodal", "visib_iou": 0.5}, [],
                         random_weights=True, oracle=True)
-    assert rep.title.startswith("oracle proposals on prim") and rep.labels == [ev.ORACLE_LABEL, ev.RANDOM_WEIGHTS_LABEL]
+    assert rep.title.startswith("oracle proposals on prim") and rep.labels == [ev.ORACLE_PROPOSALS_LABEL, ev.RANDOM_WEIGHTS_LABEL]
     import matplotlib.pyplot as plt
 
     titles = []
@@ -365,4 +365,4 @@ def test_cli_ablate_oracle_table_is_titled_as_oracle(setup, tmp_path, capsys):
     assert cli.main(argv) == 0
     md = (tmp_path / "out" / "ablation_weights_prim.md").read_text()
     assert md.startswith("# Ablation 'weights' with oracle proposals on prim") and "**oracle proposals**" in md
-    assert json.loads((tmp_path / "out" / "ablation_weights_prim.json").read_text())["labels"] == [ev.ORACLE_LABEL]
+    assert json.loads((tmp_path / "out" / "ablation_weights_prim.json").read_text())["labels"] == [ev.ORACLE_PROPOSALS_LABEL]

@@ -90,13 +90,13 @@ def _bundle(tmp_path, n_objects=3, order=None):
     from clon.artifacts.bundle import read_bundle
     from clon.artifacts.manifest import ObjectEntry
     from clon.export.pack import cue_record, write_packed
-    from clon.export.toy_bundle import toy_dinov3_graph
+    from clon.export.toy_bundle import synthetic_object_arrays, toy_dinov3_graph
 
     memory = latency.synthetic_memory(n_objects)
     prompts = latency.synthetic_prompts(memory)
     if order is not None:
         prompts = [prompts[i] for i in order]
-    arrays = latency.synthetic_object_arrays(n_objects, dim=8, n_patches=4, n_views=3, n_points=5)
+    arrays = synthetic_object_arrays(n_objects, dim=8, n_patches=4, n_views=3, n_points=5)
     arrays["prompt_features"] = np.arange(len(prompts), dtype=np.float32)[:, None, None] * np.ones((1, 32, 4), np.float32)
     arrays["prompt_mask"] = np.ones((len(prompts), 32), np.int64)
     objects = [ObjectEntry(obj_id=i + 1, name=n, index=i) for i, (n, _) in enumerate(memory)]
@@ -132,7 +132,7 @@ def test_torch_session_behaves_like_an_ort_session():
     import torch
 
     from clon.benchmarks.latency.reference_torch import TorchSession
-    from clon.runtime.sessions import NodeArg
+    from clon.runtime.session_types import NodeArg
 
     class Two(torch.nn.Module):
         def forward(self, a, b):
@@ -268,7 +268,7 @@ def test_micro_inputs_and_nms_agreement():
     assert [r["masks"] for r in rows] == [12, 24] and all(r["agree"] for r in rows)
     assert all(0 < r["kept"] < r["masks"] for r in rows)  # clusters of near-duplicates are merged
     rgb, mask = micro.synthetic_template((60, 80))
-    from clon.runtime import cues
+    from clon.artifacts import cue_weights as cues
 
     assert micro.hs_entropy_numpy(rgb, mask) == pytest.approx(cues.hs_entropy(rgb, mask), abs=1e-12)
 

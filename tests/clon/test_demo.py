@@ -8,10 +8,10 @@ from clon import demo
 
 def test_oracle_runs_are_labelled_as_such():
     """The demo's oracle overlays and every output of an oracle run say "oracle proposals"."""
-    from clon.benchmarks.eval.oracle import OracleProposals
+    from clon.benchmarks.eval.oracle import BopGtProposals
     from clon.runtime.detector import proposal_source_label
 
-    assert proposal_source_label(OracleProposals()) == "oracle proposals"
+    assert proposal_source_label(BopGtProposals()) == "oracle proposals"
     assert proposal_source_label(None) == "sam3"
 
 

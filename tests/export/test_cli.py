@@ -57,7 +57,7 @@ def test_bundle_inspect_names_a_bad_file(tmp_path, capsys):
 
 
 def test_checkpoint_and_random_weights_are_refused_together(cube_set, tmp_path, capsys):
-    """--sam3 used to be ignored silently beside --random-tiny."""
+    """--sam3 beside --random-tiny is refused by name, not ignored."""
     code = main(["export", str(cube_set), "--sam3", "/nonexistent", "--random-tiny", "--out", str(tmp_path / "x.clon")])
     err = capsys.readouterr().err
     assert code == 2 and "--sam3 /nonexistent and --random-tiny exclude each other" in err and "Traceback" not in err

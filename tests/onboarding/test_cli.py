@@ -15,7 +15,7 @@ import pytest
 from clon.artifacts.object_set import N_TEMPLATES, load_object_set
 from clon.cli import main
 from clon.onboarding.meshes import load_mesh_mm
-from clon.runtime import cues
+from clon.artifacts import cue_weights as cues
 
 
 @numba.njit(cache=True)

@@ -14,11 +14,11 @@ from clon.robot.motor_calibration import (
     Calibration,
     CalibrationError,
     MotorCalibration,
+    calibrate_motors,
     check_against_bus,
     eprom_plan,
     homing_offset_for,
     parse_calibration,
-    run_calibration,
     unwrap_range,
     write_to_bus,
 )
@@ -46,7 +46,7 @@ def _calibrate(sim, sweeps):
             threading.Thread(target=sweep, daemon=True).start()
 
     try:
-        return run_calibration(bus, user, done.is_set, period_s=0.005), bus
+        return calibrate_motors(bus, user, done.is_set, period_s=0.005), bus
     except BaseException:
         bus.disconnect()
         raise

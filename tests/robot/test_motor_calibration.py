@@ -10,11 +10,11 @@ from clon.robot.feetech.bus import FeetechBus
 from clon.robot.motor_calibration import (
     CalibrationError,
     CalibrationMismatchError,
+    calibrate_motors,
     check_against_bus,
     default_calibration,
     load_calibration,
     parse_calibration,
-    run_calibration,
     write_to_bus,
 )
 from clon.robot.sim.bus import SimBus
@@ -114,7 +114,7 @@ def test_calibration_procedure_over_the_simulated_bus(tmp_path):
 
                 threading.Thread(target=sweep, daemon=True).start()
 
-        cal = run_calibration(bus, user, done.is_set, period_s=0.005)
+        cal = calibrate_motors(bus, user, done.is_set, period_s=0.005)
         assert "middle" in prompts[0]
         for mid, raw in middle.items():
             name = next(n for n, c in cal.motors.items() if c.id == mid)

@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from clon.robot.feetech.bus import MotorOverloadError
+from clon.robot.feetech.errors import MotorOverloadError
 from clon.robot.motor_calibration import default_calibration
 from clon.robot.pick import PickConfig, PickConfigError, execute, goals_for, interpolate, joints_from_bus, plan_pick
 from clon.robot.recover import RecoverError, recover

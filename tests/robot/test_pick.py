@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from clon.robot.feetech.bus import ChecksumError, FeetechBus, MotorNotRespondingError, MotorOverloadError
+from clon.robot.feetech.bus import FeetechBus
+from clon.robot.feetech.errors import ChecksumError, MotorNotRespondingError, MotorOverloadError
 from clon.robot.motor_calibration import JointLimitError, default_calibration, write_to_bus
 from clon.robot.kinematics import UnreachableError
 from clon.robot.pick import (

@@ -2,7 +2,7 @@
 
 import pytest
 
-from clon.robot.feetech.bus import ChecksumError, MotorNotRespondingError
+from clon.robot.feetech.errors import ChecksumError, MotorNotRespondingError
 from clon.robot.motor_calibration import default_calibration
 from clon.robot.pick import PickConfig, execute, goals_for, interpolate, joints_from_bus, plan_pick
 from clon.robot.sim.bus import SimBus

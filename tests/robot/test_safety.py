@@ -7,7 +7,8 @@ import termios
 import pytest
 
 from clon.errors import ClonError
-from clon.robot.feetech.bus import BusError, FeetechBus, PortLostError
+from clon.robot.feetech.bus import FeetechBus
+from clon.robot.feetech.errors import BusError, PortLostError
 from clon.robot.motor_calibration import (
     CalibrationError,
     CalibrationRangeError,
@@ -236,7 +237,7 @@ def test_errors_are_clon_errors():
 
 
 def test_short_status_packet_is_a_checksum_error_never_a_silent_position(sim):
-    from clon.robot.feetech.bus import ChecksumError
+    from clon.robot.feetech.errors import ChecksumError
     from clon.robot.sim.bus import status_packet
 
     bus = _bus(sim)

@@ -61,7 +61,7 @@ def test_preflight_refuses_a_calibration_the_motors_do_not_store(sim):
 
 
 def test_error_bits_are_named():
-    assert error_bits(0) == [] and error_bits(1 | 32) == ["voltage", "overload"]
+    assert error_bits(0) == [] and error_bits(1 | 32) == ["overload", "input voltage"]
 
 
 def test_cli_status_table_json_and_watch(sim, capsys):

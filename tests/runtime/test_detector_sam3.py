@@ -336,7 +336,7 @@ def test_a_bundle_tokenizer_that_cannot_feed_the_text_graph_is_a_one_line_error(
     assert not (tmp_path / "refused.clon").exists()
     # a bundle written by an exporter that did not check (the runtime must not trust the exporter)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("clon.runtime.text_encoder.embedding_table_rows", lambda graph: None)
+        mp.setattr("clon.export.pack.embedding_table_rows", lambda graph: None)
         bundle = _pack(tiny_models, tiny_export, tmp_path / "far.clon", [["red disc"], ["blue bar"]], far_tokenizer)
     img = tmp_path / "000001.png"
     cv2.imwrite(str(img), scene_rgb[..., ::-1])

@@ -90,6 +90,6 @@ def test_scene_camera_error_names_the_flag():
 
 
 def test_robot_bundle_label_says_random_weights():
-    from clon.robot.run_pick import bundle_label
+    from clon.robot.pick import bundle_label
 
     assert "RANDOM WEIGHTS" in bundle_label("x.clon", True) and "RANDOM" not in bundle_label("x.clon", False)

@@ -133,7 +133,7 @@ class _MetaSession:
     """The metadata getter of an onnxruntime session, holding a crafted ``clon.preprocessing`` entry."""
 
     def __init__(self, raw):
-        from clon.runtime.sessions import ModelMeta
+        from clon.runtime.session_types import ModelMeta
 
         self._meta = ModelMeta({} if raw is None else {"clon.preprocessing": raw})
 

@@ -140,8 +140,8 @@ def test_query_scores_formula():
 def test_proposer_and_text_encoder_from_a_bundle(tmp_path, tiny_export):
     from clon.artifacts.bundle import read_bundle
     from clon.artifacts.manifest import ObjectEntry, PromptEntry
-    from clon.benchmarks.latency.synthetic import synthetic_object_arrays
     from clon.export.pack import cue_record, write_packed
+    from clon.export.toy_bundle import synthetic_object_arrays
     from clon.runtime.sessions import make_session
     from clon.runtime.text_encoder import TextEncoder
 

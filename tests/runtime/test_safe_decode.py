@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from clon.decode_check import max_encoded_bytes
 from clon.runtime import inputs as rio
 from clon.runtime.inputs import InputError
 from clon.runtime.safe_decode import check_image_header, image_header
@@ -74,7 +75,7 @@ def test_read_image_and_decode_image_bytes_agree(tmp_path):
 
 def test_read_image_refuses_a_file_larger_than_any_image_within_the_limit(tmp_path, header_only_png):
     f = tmp_path / "big.png"
-    f.write_bytes(header_only_png(40, 40, colour=2, bits=8) + bytes(rio.max_encoded_bytes(1000)))
+    f.write_bytes(header_only_png(40, 40, colour=2, bits=8) + bytes(max_encoded_bytes(1000)))
     with pytest.raises(InputError, match="larger than any image within"):
         rio.read_image(f, max_pixels=1000)
 

@@ -87,9 +87,8 @@ def _bundle(tmp_path, graphs: dict, prompt_d=TEXT_D, descriptor_dim=DESC_D, crop
 
     from clon.artifacts.bundle import read_bundle
     from clon.artifacts.manifest import ObjectEntry, PromptEntry
-    from clon.benchmarks.latency.synthetic import synthetic_object_arrays
-    from clon.export.toy_bundle import toy_dinov3_graph
     from clon.export.pack import cue_record, write_packed
+    from clon.export.toy_bundle import synthetic_object_arrays, toy_dinov3_graph
 
     graphs = {"dinov3": toy_dinov3_graph(tmp_path / "dinov3.onnx", dim=descriptor_dim, size=crop), **graphs}
     arrays = synthetic_object_arrays(2, dim=DESC_D, n_patches=4, n_views=2, n_points=5)

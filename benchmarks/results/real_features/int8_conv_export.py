@@ -1,4 +1,4 @@
-"""int8 variants of the MobileNetV2 descriptor graph that `clon export --precision int8` does not offer (issue 13).
+"""int8 variants of the MobileNetV2 descriptor graph that `clon export --precision int8` does not offer.
 
 The default int8 (``export/quantize.py``: dynamic, per-tensor QInt8, op types MatMul/Gemm) leaves a CNN
 untouched. This script runs the SAME export pipeline (``clon.export.pipeline.export_bundle``, int8, the

@@ -1,8 +1,8 @@
-"""S_sem drift of reduced-precision descriptor graphs (issue 13) over the oracle proposals of a dataset.
+"""S_sem drift of reduced-precision descriptor graphs over the oracle proposals of a dataset.
 
 Each bundle scores with its OWN template descriptors (computed at export with its own graph) and its own
 descriptor graph, exactly as the detector does. For every target image the proposals are the oracle ones
-(rendered GT visible masks + distractors, ``OracleProposals``); per proposal the query class descriptor's
+(rendered GT visible masks + distractors, ``BopGtProposals``); per proposal the query class descriptor's
 cosine to fp32 and the full S_sem [N, C] matrix (``scoring.semantic_scores``, the detector's top-k) are
 compared with the fp32 bundle's; also how often the S_sem argmax object changes.
 
@@ -19,6 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.artifacts.bop_dataset import BopDataset
+from clon.benchmarks.eval.oracle import BopGtProposals
+from clon.runtime import scoring
+from clon.runtime.batch import image_inputs
+from clon.runtime.detector import Detector
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -28,14 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
-    from clon.artifacts.bop_dataset import BopDataset
-    from clon.benchmarks.eval.oracle import OracleProposals
-    from clon.runtime import scoring
-    from clon.runtime.batch import image_inputs
-    from clon.runtime.detector import Detector
-
     t0 = time.perf_counter()
-    src = OracleProposals()
+    src = BopGtProposals()
     dets = {"fp32": Detector.from_bundle(args.ref, proposal_source=src)}
     for b in args.bundle:
         name, path = b.split("=", 1)

@@ -1,4 +1,4 @@
-"""Precision table of issue 13: fp32 vs fp16 vs int8 MobileNetV2 descriptor graphs on rendered scenes.
+"""Precision table: fp32 vs fp16 vs int8 MobileNetV2 descriptor graphs on rendered scenes.
 
 Per bundle: the manifest's ``precision_gate`` (template cls/patch cosine to fp32), then
 ``clon eval --bundle B --dataset D --oracle --weights W --out O [--no-depth]`` for W = semantic and
@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from clon.artifacts.bundle import read_bundle
+
 HERE = Path(__file__).resolve().parent
 RUNS = [("semantic", "rgb"), ("semantic", "rgbd"), ("calibrated", "rgb"), ("calibrated", "rgbd")]
 
@@ -34,7 +36,6 @@ def main(argv=None) -> int:
     ap.add_argument("--record", action="append", default=[], help="NAME=JSON from int8_conv_export.py")
     ap.add_argument("--out", default=str(HERE))
     args = ap.parse_args(argv)
-    from clon.artifacts.bundle import read_bundle
 
     py = [os.path.relpath(sys.executable), "-m", "clon"]
     log, rows = [], {}

@@ -1,4 +1,4 @@
-"""Direct S_geo check on rendered scenes with known poses (issue 13): does S_geo favour the wrong object?
+"""Direct S_geo check on rendered scenes with known poses: does S_geo favour the wrong object?
 
 For every GT instance (visib_fract >= 0.1, the evaluator's ignore threshold) the proposal is its rendered
 visible mask, exactly as the oracle source gives it, and S_geo[k] = IoU(mask box, box of object k's model
@@ -25,6 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.artifacts.bop_dataset import BopDataset
+from clon.benchmarks.eval.oracle import BopGtProposals
+from clon.runtime import scoring
+from clon.runtime.batch import image_inputs
+from clon.runtime.descriptors import mask_boxes
+from clon.runtime.detector import Detector
+
 
 def _stats(true_s: np.ndarray, other_s: np.ndarray, true_diam: np.ndarray, win_diam: np.ndarray) -> dict:
     wrong = other_s > true_s
@@ -36,69 +43,54 @@ def _stats(true_s: np.ndarray, other_s: np.ndarray, true_diam: np.ndarray, win_d
             "winner_larger_frac": float((win_diam[wrong] > true_diam[wrong]).mean()) if wrong.any() else float("nan")}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--bundle", required=True)
-    ap.add_argument("--dataset", action="append", required=True, help="repeatable")
-    ap.add_argument("--out", required=True)
-    args = ap.parse_args(argv)
-
-    from clon.artifacts.bop_dataset import BopDataset
-    from clon.benchmarks.eval.oracle import OracleProposals
-    from clon.runtime import scoring
-    from clon.runtime.batch import image_inputs
-    from clon.runtime.descriptors import mask_boxes
-    from clon.runtime.detector import Detector
-
-    t0 = time.perf_counter()
-    det = Detector.from_bundle(args.bundle, proposal_source=OracleProposals())
+def image_rows(det: Detector, ds: BopDataset, root: str, scene_id: int, im_id: int, col: dict[int, int]) -> list[dict]:
+    """One row per GT instance of the image (visible fraction >= 0.1, >= 16 visible pixels): S_sem and the three
+    S_geo of the true object and of the best other object."""
     tb = det.templates
-    info = BopDataset(args.dataset[0], "test").models_info()
-    diam = np.array([float(info[int(o)]["diameter"]) for o in tb.obj_ids], np.float64)
-    col = {int(o): i for i, o in enumerate(tb.obj_ids)}
+    rgb, depth, K = image_inputs(ds, scene_id, im_id)
+    hw = rgb.shape[:2]
+    gts = ds.gt(scene_id, im_id)
+    keep = [gi for gi, g in enumerate(gts) if (g.visib_fract or 0) >= 0.1]
+    masks = np.stack([ds.load_mask(scene_id, im_id, gi, visib=True) for gi in keep]) if keep else None
+    if masks is None:
+        return []
+    keep = [gi for gi, m in zip(keep, masks) if m.sum() >= 16]
+    masks = np.stack([ds.load_mask(scene_id, im_id, gi, visib=True) for gi in keep])
+    boxes = mask_boxes(masks)
+    q_cls, _, _ = det.descriptor.describe(rgb, masks, boxes)
+    s_sem, best = scoring.semantic_scores(q_cls, tb.cls, det.config.top_k_sem)
+    t_mm, ok = scoring.depth_centroids(masks, depth, K)
+    g_rt = scoring.geometric_scores(boxes, t_mm, ok, best, tb.R, tb.model_points_mm, K, hw)
+    n_obj, n_view = tb.R.shape[:2]
+    g_best = np.zeros_like(g_rt)
+    for v in range(n_view):  # every object at each of its template views; keep the best
+        g_best = np.maximum(g_best, scoring.geometric_scores(
+            boxes, t_mm, ok, np.full((len(keep), n_obj), v), tb.R, tb.model_points_mm, K, hw))
     rows = []
-    for root in args.dataset:
-        ds = BopDataset(root, "test")
-        for scene_id, im_id in ds.target_images("bop19"):
-            rgb, depth, K = image_inputs(ds, scene_id, im_id)
-            hw = rgb.shape[:2]
-            gts = ds.gt(scene_id, im_id)
-            keep = [gi for gi, g in enumerate(gts) if (g.visib_fract or 0) >= 0.1]
-            masks = np.stack([ds.load_mask(scene_id, im_id, gi, visib=True) for gi in keep]) if keep else None
-            if masks is None:
-                continue
-            keep = [gi for gi, m in zip(keep, masks) if m.sum() >= 16]
-            masks = np.stack([ds.load_mask(scene_id, im_id, gi, visib=True) for gi in keep])
-            boxes = mask_boxes(masks)
-            q_cls, _, _ = det.descriptor.describe(rgb, masks, boxes)
-            s_sem, best = scoring.semantic_scores(q_cls, tb.cls, det.config.top_k_sem)
-            t_mm, ok = scoring.depth_centroids(masks, depth, K)
-            g_rt = scoring.geometric_scores(boxes, t_mm, ok, best, tb.R, tb.model_points_mm, K, hw)
-            n_obj, n_view = tb.R.shape[:2]
-            g_best = np.zeros_like(g_rt)
-            for v in range(n_view):  # every object at each of its template views; keep the best
-                g_best = np.maximum(g_best, scoring.geometric_scores(
-                    boxes, t_mm, ok, np.full((len(keep), n_obj), v), tb.R, tb.model_points_mm, K, hw))
-            for j, gi in enumerate(keep):
-                g = gts[gi]
-                c = col[int(g.obj_id)]
-                pts = tb.model_points_mm[c].astype(np.float64) @ np.asarray(g.R).T + np.asarray(g.t_mm)
-                pb = scoring.project_box(pts, K, hw)
-                others = [k for k in range(n_obj) if k != c]
-                rows.append({
-                    "dataset": str(root), "scene_id": scene_id, "im_id": im_id, "gt_idx": gi, "obj_id": int(g.obj_id),
-                    "visib_fract": float(g.visib_fract), "depth_ok": bool(ok[j]),
-                    "s_sem_true": float(s_sem[j, c]), "s_sem_top_other": float(s_sem[j, others].max()),
-                    "runtime_true": float(g_rt[j, c]), "runtime_other": float(g_rt[j, others].max()),
-                    "runtime_winner": int(tb.obj_ids[others[int(np.argmax(g_rt[j, others]))]]),
-                    "bestR_true": float(g_best[j, c]), "bestR_other": float(g_best[j, others].max()),
-                    "bestR_winner": int(tb.obj_ids[others[int(np.argmax(g_best[j, others]))]]),
-                    "gt_pose_true": float(scoring.box_iou(pb, boxes[j])) if pb is not None else 0.0,
-                })
+    for j, gi in enumerate(keep):
+        g = gts[gi]
+        c = col[int(g.obj_id)]
+        pts = tb.model_points_mm[c].astype(np.float64) @ np.asarray(g.R).T + np.asarray(g.t_mm)
+        pb = scoring.project_box(pts, K, hw)
+        others = [k for k in range(n_obj) if k != c]
+        rows.append({
+            "dataset": str(root), "scene_id": scene_id, "im_id": im_id, "gt_idx": gi, "obj_id": int(g.obj_id),
+            "visib_fract": float(g.visib_fract), "depth_ok": bool(ok[j]),
+            "s_sem_true": float(s_sem[j, c]), "s_sem_top_other": float(s_sem[j, others].max()),
+            "runtime_true": float(g_rt[j, c]), "runtime_other": float(g_rt[j, others].max()),
+            "runtime_winner": int(tb.obj_ids[others[int(np.argmax(g_rt[j, others]))]]),
+            "bestR_true": float(g_best[j, c]), "bestR_other": float(g_best[j, others].max()),
+            "bestR_winner": int(tb.obj_ids[others[int(np.argmax(g_best[j, others]))]]),
+            "gt_pose_true": float(scoring.box_iou(pb, boxes[j])) if pb is not None else 0.0,
+        })
+    return rows
+
+
+def summarise(rows: list[dict], diam: np.ndarray, col: dict[int, int]) -> dict:
+    """summary / per_object / by_visib over the rows with a depth centroid, for the runtime and best-R S_geo."""
     r = [x for x in rows if x["depth_ok"]]
     true_d = np.array([diam[col[x["obj_id"]]] for x in r])
-    out = {"bundle": args.bundle, "datasets": args.dataset, "n_instances": len(rows), "n_with_depth": len(r),
-           "wall_s": None, "summary": {}, "per_object": {}, "by_visib": {}, "rows": rows}
+    out = {"summary": {}, "per_object": {}, "by_visib": {}}
     for mode in ("runtime", "bestR"):
         ts = np.array([x[f"{mode}_true"] for x in r])
         os_ = np.array([x[f"{mode}_other"] for x in r])
@@ -114,6 +106,30 @@ def main(argv=None) -> int:
     out["summary"]["gt_pose_true_mean"] = float(gp.mean())
     ss = np.array([x["s_sem_true"] > x["s_sem_top_other"] for x in r])
     out["summary"]["s_sem_true_is_top_frac"] = float(ss.mean())
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--bundle", required=True)
+    ap.add_argument("--dataset", action="append", required=True, help="repeatable")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+
+    t0 = time.perf_counter()
+    det = Detector.from_bundle(args.bundle, proposal_source=BopGtProposals())
+    obj_ids = det.templates.obj_ids
+    info = BopDataset(args.dataset[0], "test").models_info()
+    diam = np.array([float(info[int(o)]["diameter"]) for o in obj_ids], np.float64)
+    col = {int(o): i for i, o in enumerate(obj_ids)}
+    rows = []
+    for root in args.dataset:
+        ds = BopDataset(root, "test")
+        for scene_id, im_id in ds.target_images("bop19"):
+            rows += image_rows(det, ds, root, scene_id, im_id, col)
+    stats = summarise(rows, diam, col)
+    out = {"bundle": args.bundle, "datasets": args.dataset, "n_instances": len(rows),
+           "n_with_depth": sum(x["depth_ok"] for x in rows), "wall_s": None, **stats, "rows": rows}
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     Path(args.out).write_text(json.dumps(out, indent=1))
     print(json.dumps({k: out[k] for k in ("n_instances", "n_with_depth", "wall_s", "summary", "by_visib")}, indent=1))

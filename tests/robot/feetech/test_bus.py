@@ -2,10 +2,10 @@
 
 import pytest
 
-from clon.robot.feetech.bus import (
+from clon.robot.feetech.bus import FeetechBus
+from clon.robot.feetech.errors import (
     BaudrateError,
     ChecksumError,
-    FeetechBus,
     MotorNotRespondingError,
     MotorOverloadError,
     PortBusyError,

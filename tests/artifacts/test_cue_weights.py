@@ -1,11 +1,11 @@
-"""Cue statistics and weights (clon.runtime.cues) against the paper's table and basic properties."""
+"""Cue statistics and weights (clon.artifacts.cue_weights) against the paper's table and basic properties."""
 
 import math
 
 import numpy as np
 import pytest
 
-from clon.runtime import cues
+from clon.artifacts import cue_weights as cues
 
 # Paper appendix table: set, s_dis, e_app, g_dis, w_sem, w_app, w_geo
 PAPER_TABLE = [
