@@ -94,12 +94,15 @@ class Member:
 
 @dataclass(frozen=True)
 class GraphSpec:
-    """One ONNX graph: its member, its external-data members (beside it), its input/output names."""
+    """One ONNX graph: its member, its external-data members (beside it), its input/output names, and the
+    identity of what it was exported from (``export/graph_identity.py``: checkpoint hash or random seed and
+    config, exporter, precision, attention form), so a later export can take it as it is."""
 
     member: str
     external_data: tuple[str, ...] = ()
     inputs: tuple[str, ...] = ()
     outputs: tuple[str, ...] = ()
+    identity: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -210,7 +213,8 @@ class Manifest:
             "models": self.models,
             "precision": self.precision,
             "graphs": {k: {"member": g.member, "external_data": list(g.external_data), "inputs": list(g.inputs),
-                           "outputs": list(g.outputs)} for k, g in self.graphs.items()},
+                           "outputs": list(g.outputs), **({"identity": g.identity} if g.identity is not None else {})}
+                       for k, g in self.graphs.items()},
             "preprocessing": {"dinov3": _prep_json(self.descriptor), "sam3": _prep_json(self.sam3)},
             "descriptor": {**asdict(self.descriptor_model), "grid": self.descriptor.grid},
             "objects": [{k: v for k, v in asdict(o).items() if v is not None} for o in self.objects],
@@ -229,12 +233,13 @@ def _prep_json(p) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
 
-def graph_spec(name: str, member: str, external_data=()) -> GraphSpec:
+def graph_spec(name: str, member: str, external_data=(), identity: dict | None = None) -> GraphSpec:
     """The contract's spec for graph ``name`` stored at ``member``."""
     if name not in GRAPH_SIGNATURES:
         raise BundleError(f"unknown graph {name!r} (known: {', '.join(GRAPH_SIGNATURES)})")
     inputs, outputs = GRAPH_SIGNATURES[name]
-    return GraphSpec(member=member, external_data=tuple(external_data), inputs=inputs, outputs=outputs)
+    return GraphSpec(member=member, external_data=tuple(external_data), inputs=inputs, outputs=outputs,
+                     identity=None if identity is None else dict(identity))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -333,13 +338,39 @@ def _parse_graphs(f: _Fields, m: dict, members: dict) -> dict[str, GraphSpec]:
         if inputs != want_in or outputs != want_out:
             raise BundleError(f"{f.where}: graph {name!r} has signature {list(inputs)} -> {list(outputs)}, "
                               f"expected {list(want_in)} -> {list(want_out)}")
-        graphs[name] = GraphSpec(member, extra, inputs, outputs)
+        graphs[name] = GraphSpec(member, extra, inputs, outputs, _parse_identity(f, g, f"{p}.identity"))
     if "dinov3" not in graphs:
         raise BundleError(f"{f.where}: manifest field 'graphs' lacks the 'dinov3' descriptor graph")
     sam3 = [g for g in SAM3_RUNTIME_GRAPHS if g in graphs]
     if sam3 and len(sam3) != len(SAM3_RUNTIME_GRAPHS):
         raise BundleError(f"{f.where}: SAM 3 graphs are incomplete: has {sam3}, needs {list(SAM3_RUNTIME_GRAPHS)}")
     return graphs
+
+
+MAX_IDENTITY_FIELDS = 64
+
+
+def _parse_identity(f: _Fields, g: dict, path: str) -> dict | None:
+    """A graph's export identity: optional (a bundle without it is never reused), else an object of at most
+    ``MAX_IDENTITY_FIELDS`` fields whose values are strings, numbers, booleans, null or one level of such
+    objects: it is only compared for equality, never interpreted."""
+    raw = f.get(g, "identity", path, None)
+    if raw is None:
+        return None
+    scalar = (str, int, float, bool, type(None))
+
+    def flat(d, where):
+        if not isinstance(d, dict) or len(d) > MAX_IDENTITY_FIELDS:
+            raise f.fail(where, f"an object of at most {MAX_IDENTITY_FIELDS} fields", d)
+        return all(isinstance(v, scalar) and (not isinstance(v, str) or len(v) <= 1000) for v in d.values())
+
+    flat(raw, path)
+    for k, v in raw.items():
+        if not isinstance(v, scalar) and not (isinstance(v, dict) and flat(v, f"{path}.{k}")):
+            raise f.fail(f"{path}.{k}", "a string, number, boolean, null or an object of those", v)
+        if isinstance(v, str) and len(v) > 1000:
+            raise f.fail(f"{path}.{k}", "a string of at most 1000 characters", v)
+    return raw
 
 
 def _parse_descriptor_prep(f: _Fields, d: dict) -> DescriptorPreprocessing:

@@ -25,6 +25,9 @@ On-disk layout (``manifest.json`` is written last, so a folder without it is not
                                     settings; written last = object complete
         views/                      PNG previews for people (not read back): templates.png contact
                                     sheet, memory_view_XX.png = the views shown to the VLM
+      models/                       BOP models folder of the set's objects (``clon synth --models``):
+                                    obj_XXXXXX.ply (mm, the mesh as onboarded, vertex colours) and
+                                    models_info.json (diameter, min_*, size_*, symmetries where known)
 
 Schema 1 (clon <= this change) kept the templates uncompressed in ``templates.safetensors`` (rgb u8
 [V,H,W,3], depth_mm f32 [V,H,W], mask u8 [V,H,W], R, t_mm, K; about 100 MB per object); it is still
@@ -46,11 +49,13 @@ from pathlib import Path
 
 import numpy as np
 
-from clon import decode_check
+from clon import __version__, decode_check
+from clon.artifacts import bop_dataset
+from clon.artifacts import cue_weights
 from clon.artifacts.manifest import GENERIC_PROMPTS
 from clon.display import printable
 from clon.errors import ClonError, exception_reason, funnel_errors
-from clon.fileio import loads_json_strict, write_text_atomic
+from clon.fileio import loads_json_strict, write_bytes_atomic, write_text_atomic
 
 OBJECT_SET_SCHEMA = 2  # 2: PNG templates (rgb/, depth/ 16-bit, mask/) + templates.json
 MAX_TEMPLATE_SIDE = 8192  # templates are rendered at 640 x 480; bounds the buffers a crafted templates.json asks for
@@ -466,3 +471,179 @@ def load_object_set(path: str | Path) -> ObjectSetMemory:
     return ObjectSetMemory(objects=objects, e_app=e_app, g_dis=g_dis,
                            metadata=manifest.get("metadata"), generic_prompts=generic,
                            clon_version=str(manifest.get("clon_version", "")), schema=int(manifest["schema"]))
+
+
+# ----------------------------------------------------------------------------------------------
+# The set as a whole: its statistics, its objects, and editing it one object at a time
+
+
+MODELS_DIR = "models"  # the set's BOP models folder
+MODELS_INFO = "models_info.json"
+_MANIFEST_KEYS = ("format", "schema", "clon_version", "metadata", "generic_prompts", "e_app", "g_dis", "n_templates",
+                  "objects")
+
+
+def set_statistics(objects: list[OnboardedObject]) -> tuple[float, float]:
+    """(e_app, g_dis) of a set (paper Sec. 3.1): e_app the mean of the objects' own e_app (every object has the
+    same N_T views, so this is the mean over all views), g_dis from their centre-aligned boxes. The one place
+    both are computed, so a fresh onboarding and an edited set give the same numbers for the same objects."""
+    g = cue_weights.g_dis(np.stack([np.asarray(o.info.bbox_size_mm, np.float64) for o in objects]))
+    return float(np.mean([o.e_app for o in objects])), float(g)
+
+
+def read_object_summary(set_dir: str | Path, obj_id: int) -> OnboardedObject:
+    """One finished object without its templates and model points (info, linguistic memory, e_app)."""
+    d = Path(set_dir) / object_dir_name(obj_id)
+    record = read_object_record(set_dir, obj_id)
+    if record is None:
+        raise ObjectSetError(f"{d}: object {obj_id} is missing or incomplete; re-run `clon onboard` on this set")
+    mem = _read_json(d / MEMORY_FILE)
+    try:
+        memory = LinguisticMemory(**mem)
+        e_app = float(record["e_app"])
+    except (TypeError, KeyError, ValueError) as exc:
+        raise ObjectSetError(f"{d}: malformed {MEMORY_FILE} or {OBJECT_JSON} ({exception_reason(exc)})") from None
+    return OnboardedObject(info=_info_from_json(record, d / OBJECT_JSON), templates=None, memory=memory,
+                           model_points_mm=None, e_app=e_app)
+
+
+def finished_records(set_dir: str | Path) -> list[dict]:
+    """``object.json`` of every complete ``obj_XXXXXX`` folder, by id (an unfinished set's objects)."""
+    out = []
+    set_dir = Path(set_dir)
+    if not set_dir.is_dir():
+        return out
+    for p in sorted(set_dir.iterdir()):
+        if p.is_dir() and p.name.startswith("obj_") and p.name[4:].isdigit() and len(p.name) == 10:
+            record = read_object_record(set_dir, int(p.name[4:]))
+            if record is not None and record.get("obj_id") == int(p.name[4:]):
+                out.append(record)
+    return out
+
+
+def existing_objects(set_dir: str | Path) -> list[dict]:
+    """The objects a set holds: its manifest's when it is finished, else every complete object folder
+    (an interrupted run). Each: ``{obj_id, name, ...}`` (the object's ``object.json`` where it has one)."""
+    set_dir = Path(set_dir)
+    if not (set_dir / MANIFEST).is_file():
+        return finished_records(set_dir)
+    manifest = read_manifest(set_dir)
+    out = []
+    for o in manifest.get("objects", []):
+        try:
+            oid = int(o["obj_id"])
+        except (KeyError, TypeError, ValueError):
+            raise ObjectSetError(f"{set_dir / MANIFEST}: malformed object entry {o!r:.80}; expected {{obj_id, name}}") from None
+        out.append(read_object_record(set_dir, oid) or {"obj_id": oid, "name": str(o.get("name", ""))})
+    return out
+
+
+def describe_objects(records: list[dict]) -> str:
+    """``1 'duck', 2 'mug'`` for one-line messages (names made printable)."""
+    return ", ".join(f"{int(r['obj_id'])} '{printable(r.get('name', ''), limit=40)}'" for r in records)
+
+
+def find_object(set_dir: str | Path, records: list[dict], key: str | int) -> dict:
+    """The object named ``key`` or with id ``key``; a clear error when none or several match."""
+    text = str(key).strip()
+    if text.isdigit():
+        hits = [r for r in records if int(r["obj_id"]) == int(text)]
+    else:
+        hits = [r for r in records if r.get("name") == text]
+    if not hits:
+        raise ObjectSetError(f"{set_dir}: no object '{printable(text, limit=60)}' in the set; it holds "
+                             f"{describe_objects(records) or 'no objects'} (give a name or an id)")
+    if len(hits) > 1:
+        raise ObjectSetError(f"{set_dir}: {len(hits)} objects are named '{printable(text, limit=60)}' "
+                             f"({describe_objects(hits)}); give the id instead")
+    return hits[0]
+
+
+def list_objects(set_dir: str | Path) -> list[dict]:
+    """One row per object of a finished set: obj_id, name, memory_source, n_views, e_app."""
+    set_dir = Path(set_dir)
+    read_manifest(set_dir)
+    rows = []
+    for r in existing_objects(set_dir):
+        if "fingerprint" not in r:  # listed by the manifest but its folder is incomplete
+            raise ObjectSetError(f"{set_dir / object_dir_name(r['obj_id'])}: object {r['obj_id']} is missing or "
+                                 "incomplete; re-run `clon onboard` on this set")
+        s = read_object_summary(set_dir, int(r["obj_id"]))
+        rows.append({"obj_id": s.info.obj_id, "name": s.info.name, "memory_source": s.memory.source,
+                     "n_views": int(r.get("n_views", 0)), "e_app": s.e_app})
+    return rows
+
+
+def read_models_info(set_dir: str | Path) -> dict[str, dict]:
+    """The set's ``models/models_info.json`` keyed as written (``"1"``), or {} when the set has none."""
+    path = Path(set_dir) / MODELS_DIR / MODELS_INFO
+    if not path.is_file():
+        return {}
+    raw = _read_json(path)
+    with funnel_errors(f"{path}: malformed models info", ObjectSetError):
+        bop_dataset.parse_models_info(raw, path)
+    return dict(raw)
+
+
+def write_models_info(models_dir: str | Path, info: dict[str, dict], keep_ply: set[int]) -> Path:
+    """Write a models folder's ``models_info.json`` (ids in order) and delete every ``obj_XXXXXX.ply`` not in
+    ``keep_ply``: the set's models folder lists exactly its objects (BOP readers take every entry)."""
+    mdir = Path(models_dir)
+    mdir.mkdir(parents=True, exist_ok=True)
+    ordered = {k: info[k] for k in sorted(info, key=int)}
+    path = mdir / MODELS_INFO
+    data = (json.dumps(ordered, indent=2, ensure_ascii=False) + "\n").encode()
+    if not (path.is_file() and path.read_bytes() == data):  # unchanged: left as it is (same bytes, same mtime)
+        write_bytes_atomic(path, data)
+    for p in mdir.glob("obj_*.ply"):
+        stem = p.stem[4:]
+        if stem.isdigit() and int(stem) not in keep_ply:
+            p.unlink()
+    return path
+
+
+def remove_stray_objects(set_dir: str | Path, keep: set[int]) -> list[Path]:
+    """Delete ``obj_XXXXXX`` folders of objects no longer in the set (e.g. left by an interrupted edit)."""
+    removed = []
+    for p in Path(set_dir).iterdir():
+        if p.is_dir() and p.name.startswith("obj_") and p.name[4:].isdigit() and int(p.name[4:]) not in keep:
+            shutil.rmtree(p)
+            removed.append(p)
+    return removed
+
+
+def rewrite_manifest(set_dir: str | Path, objects: list[OnboardedObject], manifest: dict) -> ObjectSetMemory:
+    """The manifest of ``objects`` (by id) with the set statistics recomputed for them, the set-level fields
+    (metadata tag, generic prompts, onboarding settings) kept from ``manifest``."""
+    objects = sorted(objects, key=lambda o: o.info.obj_id)
+    e, g = set_statistics(objects)
+    memory = ObjectSetMemory(objects=objects, e_app=e, g_dis=g, metadata=manifest.get("metadata"),
+                             generic_prompts=tuple(manifest.get("generic_prompts", GENERIC_PROMPTS)),
+                             clon_version=__version__)
+    write_manifest(set_dir, memory, extra={k: v for k, v in manifest.items() if k not in _MANIFEST_KEYS})
+    return memory
+
+
+def remove_object(set_dir: str | Path, key: str | int) -> tuple[dict, ObjectSetMemory]:
+    """Remove one object (by name or id) from a finished set; returns its record and the new set summary.
+
+    The other objects keep their ids and files; e_app and g_dis are recomputed for the remaining objects
+    (what a fresh onboarding of them gives). Order: the models folder entry first, then the manifest, then
+    the object's folder, so an interrupted removal either re-runs or leaves only an unlisted folder behind.
+    """
+    set_dir = Path(set_dir)
+    manifest = read_manifest(set_dir)
+    records = existing_objects(set_dir)
+    target = find_object(set_dir, records, key)
+    oid = int(target["obj_id"])
+    if len(records) == 1:
+        raise ObjectSetError(f"{set_dir}: object {oid} '{printable(target.get('name', ''), limit=40)}' is the set's "
+                             "only object; a set needs at least one (onboard another with --add first)")
+    remaining = [read_object_summary(set_dir, int(r["obj_id"])) for r in records if int(r["obj_id"]) != oid]
+    info = read_models_info(set_dir)
+    if info or (set_dir / MODELS_DIR).is_dir():
+        info.pop(str(oid), None)
+        write_models_info(set_dir / MODELS_DIR, info, keep_ply={int(k) for k in info})
+    memory = rewrite_manifest(set_dir, remaining, manifest)
+    remove_stray_objects(set_dir, keep={o.info.obj_id for o in remaining})
+    return target, memory

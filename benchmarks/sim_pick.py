@@ -98,7 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--object", default="duck")
+    p.add_argument("--object", default=None, help="the object to pick (default: duck, or with --objects every "
+                   "object of the set)")
+    p.add_argument("--objects", metavar="SET", help="an onboarded object set: its meshes (SET/models) go into the "
+                   "scene and every object of it is benchmarked unless --object names one")
+    p.add_argument("--density", type=float, default=500.0, help="kg/m^3 of the mesh objects (mass = density x volume)")
+    p.add_argument("--up", default="+z", choices=("+x", "-x", "+y", "-y", "+z", "-z"),
+                   help="the model axis of the set's meshes that points up (default +z, BOP)")
     det = p.add_mutually_exclusive_group()
     det.add_argument("--bundle", help="detect with the CLON runtime on this bundle (default: MuJoCo's ground-truth "
                      "mask); a bundle without SAM 3 gets the renderer's masks as proposals")
@@ -115,9 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     if not all(np.isfinite(args.area or [0.0])) or box[0][0] > box[0][1] or box[1][0] > box[1][1]:
         p.error(f"--area {args.area}: expected finite X0 <= X1 and Y0 <= Y1 (table m)")
 
-    from clon.robot.motor_calibration import default_calibration
-    from clon.robot.pick import PickConfig
-    from clon.robot.sim.pick import ORACLE_LABEL, run_sim_pick, summary_line
+    from clon.robot.sim.pick import ORACLE_LABEL
 
     detect = label = None
     frame: dict = {}
@@ -131,29 +135,79 @@ def main(argv: list[str] | None = None) -> int:
         from clon.robot.run_pick import sim_detection_source
 
         detect, label = sim_detection_source(bundle, frame)
+    objects = None
+    names = [args.object or "duck"]
+    if args.objects:
+        from clon.robot.sim.mujoco_scene import objects_from_set
+
+        objects = objects_from_set(args.objects, args.up)
+        names = [args.object] if args.object else list(objects)
+    per_object = {}
+    for name in names:
+        per_object[name] = run_object(name, args, box, detect, label or ORACLE_LABEL, frame, objects, argv)
+    if len(names) > 1:
+        write_table(Path(args.out), per_object, args, argv)
+    return 0
+
+
+def run_object(name: str, args, box, detect, label: str, frame: dict, objects, argv) -> dict:
+    """``args.scenes`` seeded scenes of one object: writes ``<object>_seed<seed>.json`` and ``.md``."""
+    from clon.robot.motor_calibration import default_calibration
+    from clon.robot.pick import PickConfig
+    from clon.robot.sim.pick import run_sim_pick, summary_line
+
     cal = default_calibration()
     results = []
     t0 = time.monotonic()
     for i, sc in enumerate(random_scenes(args.scenes, args.seed, box=box)):
-        res = run_sim_pick(args.object, sc["target_xy"], PLACE_XY, cal, PickConfig(), sc["yaw_deg"], detect, label,
-                           frame_out=frame)
+        res = run_sim_pick(name, sc["target_xy"], PLACE_XY, cal, PickConfig(), sc["yaw_deg"], detect, label,
+                           frame_out=frame, objects=objects, density=args.density)
         row = res.to_json() | {"yaw_deg": sc["yaw_deg"]}
         results.append(row)
-        print(f"[{i + 1}/{args.scenes}] {sc} {summary_line(res)}" + (f" - {res.detail[:200]}" if res.cause else ""),
+        print(f"[{name} {i + 1}/{args.scenes}] {sc} {summary_line(res)}" + (f" - {res.detail[:200]}" if res.cause else ""),
               flush=True)
     summary = summarize(results)
-    meta = {"object": args.object, "seed": args.seed, "place_xy": PLACE_XY, "box": box, "detector": label or ORACLE_LABEL,
+    meta = {"object": name, "seed": args.seed, "place_xy": PLACE_XY, "box": box, "detector": label,
+            "object_set": args.objects, "density_kg_m3": args.density if objects else None, "up": args.up if objects else None,
             "wall_s": time.monotonic() - t0, "host": f"{platform.machine()} CPU, MuJoCo EGL render",
             "command": "python -m clon.benchmarks.sim_pick " + " ".join(sys.argv[1:] if argv is None else argv)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = (f"{args.object}_seed{args.seed}" + ("_area" if args.area else "")
+    stem = (f"{name}_seed{args.seed}" + ("_set" if objects else "") + ("_area" if args.area else "")
             + ("_toy_runtime" if args.toy_runtime else "_bundle" if args.bundle else ""))
     (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "summary": summary, "scenes": results}, indent=1))
     (out / f"{stem}.md").write_text(markdown(summary, results, meta))
     print(json.dumps(summary, indent=1))
     print(f"-> {out / stem}.json, .md")
-    return 0
+    return {"summary": summary, "wall_s": meta["wall_s"], "detector": label, "file": f"{stem}.json"}
+
+
+def set_table(per_object: dict, detector: str) -> list[str]:
+    """The per-object success table, the detection (mask) source stated beside every rate."""
+    lines = [f"Detection / mask source: {detector}", "",
+             "| object | success | rate | mask source | failure causes | wall s |", "|---|---|---|---|---|---|"]
+    for name, r in per_object.items():
+        s = r["summary"]
+        causes = ", ".join(f"{k}: {v}" for k, v in s["failure_causes"].items()) or "none"
+        source = "ground-truth (oracle) mask" if detector.startswith("GROUND-TRUTH") else "CLON runtime"
+        lines.append(f"| {name} | {s['successes']}/{s['scenes']} | {s['success_rate'] * 100:.0f} % | {source} | "
+                     f"{causes} | {r['wall_s']:.0f} |")
+    return lines
+
+
+def write_table(out: Path, per_object: dict, args, argv) -> None:
+    """``set_seed<seed>.json`` and ``.md``: success per object of the set."""
+    command = "python -m clon.benchmarks.sim_pick " + " ".join(sys.argv[1:] if argv is None else argv)
+    detector = next(iter(per_object.values()))["detector"]
+    doc = {"command": command, "object_set": args.objects, "density_kg_m3": args.density, "up": args.up,
+           "scenes_per_object": args.scenes, "seed": args.seed, "detector": detector, "objects": per_object}
+    (out / f"set_seed{args.seed}.json").write_text(json.dumps(doc, indent=1))
+    md = [f"# Simulated pick over an object set: {args.scenes} scenes per object (seed {args.seed})", "",
+          f"Command: `{command}`  ", f"Meshes from {args.objects}/models ({args.up} up), density "
+          f"{args.density:g} kg/m^3; success = lift >= 0.03 m and rest within 0.02 m of {PLACE_XY}.", "",
+          *set_table(per_object, detector)]
+    (out / f"set_seed{args.seed}.md").write_text("\n".join(md) + "\n")
+    print("\n".join(set_table(per_object, detector)))
 
 
 if __name__ == "__main__":

@@ -47,9 +47,13 @@ def register(sub) -> None:
     p.add_argument("--attn-chunk", type=cli_args.non_negative_int(MAX_ATTN_CHUNK), default=1024, metavar="ROWS",
                    help="query rows per score block where attention is chunked: smaller lowers peak memory, "
                         "0 = unchunked (default 1024)")
+    p.add_argument("--reuse", metavar="BUNDLE",
+                   help="an earlier bundle: each of its graphs exported from the same weights, exporter, precision and "
+                        "attention form is taken as it is (with its recorded parity), the others are exported anew; "
+                        "phrase embeddings, template descriptors and cue weights are recomputed for this object set")
     p.set_defaults(func=_export)
 
-    b = sub.add_parser("bundle", help="inspect a bundle file", description="Work with bundle files (torch-free).")
+    b = sub.add_parser("bundle", help="inspect, check or edit a bundle file", description="Work with bundle files (torch-free).")
     bsub = b.add_subparsers(dest="bundle_command", metavar="ACTION", required=True)
     i = bsub.add_parser("inspect", help="print the manifest summary of a bundle")
     i.add_argument("bundle", help="bundle file")
@@ -68,6 +72,34 @@ def register(sub) -> None:
                    help=f"threshold of the kept-queries check (default {SAM3_SCORE_THRESHOLD:g})")
     c.add_argument("--json", action="store_true", help="print the report as JSON")
     c.set_defaults(func=_check_engine)
+
+    edit = "with the bundle's own text and descriptor graphs (torch-free); the graphs are kept byte for byte and the " \
+           "cue statistics and weights are recomputed for the new set"
+    a = bsub.add_parser("add", help="add objects of an onboarded set to a bundle",
+                        description=f"Add objects of an object set to a bundle, {edit}.")
+    a.add_argument("bundle", help="bundle file")
+    a.add_argument("--objects", required=True, metavar="SET", help="onboarded object set folder holding the new objects")
+    a.add_argument("--name", action="append", metavar="NAME",
+                   help="object of SET to add (repeatable; default: every object of SET the bundle lacks)")
+    _edit_common(a)
+    r = bsub.add_parser("remove", help="remove objects from a bundle",
+                        description=f"Remove objects from a bundle, {edit}.")
+    r.add_argument("bundle", help="bundle file")
+    r.add_argument("names", nargs="+", metavar="NAME", help="object to remove (as `clon bundle inspect` lists it)")
+    _edit_common(r)
+    x = bsub.add_parser("replace", help="replace one object of a bundle by an object of an onboarded set",
+                        description=f"Replace one object of a bundle by an object of an object set, {edit}.")
+    x.add_argument("bundle", help="bundle file")
+    x.add_argument("target", metavar="NAME", help="object of the bundle to replace")
+    x.add_argument("--objects", required=True, metavar="SET", help="onboarded object set folder holding the new object")
+    x.add_argument("--with", dest="with_name", metavar="NEW", help="the set's object to put in its place (default: NAME)")
+    _edit_common(x)
+
+
+def _edit_common(p) -> None:
+    p.add_argument("--out", required=True, help="bundle file to write (may be the input bundle: written atomically)")
+    p.add_argument("--threads", type=cli_args.threads(), default=None, help="threads per session (default: all cores)")
+    p.set_defaults(func=_edit)
 
 
 def check_object_set_input(path) -> None:
@@ -93,6 +125,8 @@ def check_object_set_input(path) -> None:
 def _export(args: argparse.Namespace) -> int:
     check_object_set_input(args.object_set)  # before anything slow: the most common first-day mistake
     check_output_file(args.out, "--out")  # refuse now, not after minutes of export and parity checks
+    if not args.reuse:  # every graph is exported with torch: name a missing extra before any work
+        import onnx, torch, transformers  # noqa: E401, F401
     from clon.export.pipeline import ExportOptions, export_bundle
 
     random = "tiny" if args.random_tiny else "full" if args.random_full else None
@@ -108,9 +142,42 @@ def _export(args: argparse.Namespace) -> int:
         seed=args.seed,
         attention=args.attention,
         attn_chunk=args.attn_chunk or None,
+        reuse=args.reuse,
     )
     path = export_bundle(args.object_set, args.out, opts)
     print(f"wrote {path}")
+    return 0
+
+
+def _edit(args: argparse.Namespace) -> int:
+    """`clon bundle add | remove | replace`."""
+    import time
+
+    from clon.display import printable
+    from clon.export.bundle_edit import cue_change_lines, edit_bundle
+    from clon.runtime.sessions import SessionOptions
+
+    check_output_file(args.out, "--out")
+    options = SessionOptions(threads=args.threads)
+    t0 = time.perf_counter()
+    if args.bundle_command == "add":
+        check_object_set_input(args.objects)
+        result = edit_bundle(args.bundle, args.out, add_from=args.objects, add_names=args.name, session_options=options)
+    elif args.bundle_command == "remove":
+        result = edit_bundle(args.bundle, args.out, remove=args.names, session_options=options)
+    else:
+        check_object_set_input(args.objects)
+        result = edit_bundle(args.bundle, args.out, add_from=args.objects, replace=args.target,
+                             add_names=[args.with_name] if args.with_name else None, session_options=options)
+    names = lambda xs: ", ".join(printable(x) for x in xs) or "none"  # noqa: E731
+    print(f"added: {names(result.added)}; removed: {names(result.removed)}")
+    for line in cue_change_lines(result.old_cues, result.new_cues) + result.notes:
+        print(line)
+    print(f"wrote {printable(str(result.path), 1000)} in {time.perf_counter() - t0:.1f} s (graphs kept byte for byte)")
+    if result.random_weights:
+        from clon.export.pipeline import RANDOM_WARNING
+
+        print(RANDOM_WARNING)
     return 0
 
 

@@ -8,6 +8,7 @@ descriptors can never drift from what the runtime computes on proposals.
 from __future__ import annotations
 
 import datetime as _dt
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,7 @@ from clon.artifacts.manifest import (
     Sam3Preprocessing, graph_spec,
 )
 from clon.artifacts.object_set import ObjectSetMemory, load_object_set
+from clon.display import printable
 from clon.errors import ClonError
 from clon.artifacts import cue_weights as cues
 from clon.export.quantize import precision_gate
@@ -110,6 +112,109 @@ def template_descriptors(object_set: ObjectSetMemory, extractor, patch_dtype: st
     }
 
 
+# Per-object rows of ``arrays.safetensors`` (axis 0 = the object), and per-prompt rows
+OBJECT_ARRAYS = ("template_cls", "template_patches", "template_patch_valid", "template_R", "template_t_mm",
+                 "model_points_mm", "bbox_size_mm", "diameter_mm")
+PROMPT_ARRAYS = ("prompt_features", "prompt_mask")
+
+
+@dataclass
+class ObjectRows:
+    """Everything a bundle holds about one object: its entry, its phrases and its rows of every
+    object-dependent array (``OBJECT_ARRAYS``, and its phrases' ``PROMPT_ARRAYS`` rows when the bundle has
+    SAM 3). A fresh pack and a bundle edit both build these and go through :func:`assemble`."""
+
+    obj_id: int
+    name: str
+    e_app: float
+    memory_source: str | None
+    phrases: tuple[str, ...]
+    arrays: dict[str, np.ndarray]
+
+
+def object_rows(obj, extractor, encoder, patch_dtype: str) -> ObjectRows:
+    """One onboarded object through the descriptor graph (its templates) and the text graph (its phrases)."""
+    c, p, v = extractor.describe_templates(obj.templates)
+    arrays = {
+        "template_cls": np.asarray(c, np.float32), "template_patches": np.asarray(p).astype(patch_dtype),
+        "template_patch_valid": np.asarray(v).astype(np.uint8),
+        "template_R": np.asarray(obj.templates.R, np.float64), "template_t_mm": np.asarray(obj.templates.t_mm, np.float64),
+        # seeded by the object's id, so the same object gets the same points in any set
+        "model_points_mm": _resample_points(obj.model_points_mm, MODEL_POINTS, int(obj.info.obj_id)),
+        "bbox_size_mm": np.asarray(obj.info.bbox_size_mm, np.float64), "diameter_mm": np.float64(obj.info.diameter_mm),
+    }
+    if encoder is not None:
+        arrays.update(prompt_arrays(encoder, obj.memory.phrases))
+    return ObjectRows(int(obj.info.obj_id), obj.info.name, float(obj.e_app), obj.memory.source,
+                      tuple(obj.memory.phrases), arrays)
+
+
+def text_encoder(graph: Path, tokenizer, options: SessionOptions) -> TextEncoder:
+    return TextEncoder(make_session(graph, options), tokenizer, embedding_rows=embedding_table_rows(graph))
+
+
+def describe_objects(objects, descriptor_graph: Path, text_graph: Path | None, tokenizer, patch_dtype: str,
+                     options: SessionOptions, generic_prompts=None) -> tuple[list[ObjectRows], dict | None]:
+    """``object_rows`` of every object (and the rows of ``generic_prompts`` when given): all templates through
+    the descriptor graph, then all phrases through the text graph, one graph's session in memory at a time
+    (full size: ViT-L and SAM 3's text encoder)."""
+    extractor = DescriptorExtractor(make_session(Path(descriptor_graph), options))
+    rows = [object_rows(o, extractor, None, patch_dtype)
+            for o in tqdm(objects, desc="template descriptors", unit="object", leave=False)]
+    del extractor
+    generic = None
+    if text_graph is not None:
+        encoder = text_encoder(Path(text_graph), tokenizer, options)
+        generic = prompt_arrays(encoder, generic_prompts) if generic_prompts is not None else None
+        for r in rows:
+            r.arrays.update(prompt_arrays(encoder, r.phrases))
+    return rows, generic
+
+
+def prompt_arrays(encoder, phrases) -> dict[str, np.ndarray]:
+    """``phrases`` through the text graph: SAM 3 text features and their token masks."""
+    features, mask = encoder.embed(list(phrases))
+    return {"prompt_features": features.astype(np.float32), "prompt_mask": mask.astype(np.int64)}
+
+
+def set_cues(rows: list[ObjectRows], template_cls: np.ndarray) -> CueRecord:
+    """The object-set statistics from the objects alone (paper Sec. 3.3): s_dis over the class-token
+    prototypes g'_c (mean of the N_T class tokens), e_app the mean of the objects' e_app (every object
+    has the same N_T views, so this is the mean over all views, as onboarding computes it), g_dis over
+    their centre-aligned boxes; a property of the whole set, recomputed whenever an object changes."""
+    missing = [r.name for r in rows if r.e_app is None or not np.isfinite(r.e_app)]
+    if missing:
+        raise PackError(f"object {printable(missing[0])!r} has no e_app (its object.json predates it): re-onboard it")
+    return cue_record(cues.s_dis(template_cls.mean(axis=1)), float(np.mean([r.e_app for r in rows])),
+                      cues.g_dis(np.stack([r.arrays["bbox_size_mm"] for r in rows])))
+
+
+@dataclass
+class Packed:
+    arrays: dict[str, np.ndarray]
+    objects: list[ObjectEntry]
+    prompts: list[PromptEntry]
+    cues: CueRecord
+
+
+def assemble(generic_prompts, generic_arrays: dict[str, np.ndarray] | None, rows: list[ObjectRows]) -> Packed:
+    """The bundle's arrays, objects, prompts and cue record from the generic prompts' rows and each object's
+    rows, in the given object order (the one step after the graphs of a fresh pack and of a bundle edit)."""
+    if not rows:
+        raise PackError("the object set has no objects")
+    n_views = {r.arrays["template_cls"].shape[0] for r in rows}
+    if len(n_views) != 1:
+        raise PackError(f"all objects need the same number of template views, got {sorted(n_views)}")
+    arrays = {k: np.stack([r.arrays[k] for r in rows]) for k in OBJECT_ARRAYS}
+    if generic_arrays is not None:
+        for k in PROMPT_ARRAYS:
+            arrays[k] = np.concatenate([generic_arrays[k], *(r.arrays[k] for r in rows)])
+    prompts = prompt_rows(generic_prompts, [(r.obj_id, r.phrases) for r in rows])
+    objects = [ObjectEntry(obj_id=r.obj_id, name=r.name, index=i, e_app=r.e_app, memory_source=r.memory_source)
+               for i, r in enumerate(rows)]
+    return Packed(arrays, objects, prompts, set_cues(rows, arrays["template_cls"]))
+
+
 def pack_bundle(
     object_set: str | Path | ObjectSetMemory,
     graphs: dict[str, Path],
@@ -124,6 +229,9 @@ def pack_bundle(
     session_options: SessionOptions | None = None,
     reference_descriptor: Path | None = None,
     min_cosine: float | None = None,
+    identities: dict[str, dict] | None = None,
+    extra_manifest: dict | None = None,
+    external_data: dict[str, list[Path]] | None = None,
 ) -> Path:
     """Pack an onboarded set and graph files (``{"dinov3": path, "sam3_*": path, ...}``) into one bundle.
 
@@ -131,7 +239,8 @@ def pack_bundle(
     required together or not at all; without them the bundle only works with an injected proposal
     source (evaluation oracle). ``reference_descriptor`` (the fp32 descriptor graph of an fp16/int8
     bundle) turns on the precision gate: the template descriptors of both graphs are compared and the
-    bundle is refused below ``min_cosine`` (``precision_gate``).
+    bundle is refused below ``min_cosine`` (``precision_gate``). ``identities`` ({graph: identity},
+    ``export/graph_identity.py``) go into the manifest beside each graph.
     """
     osm = object_set if isinstance(object_set, ObjectSetMemory) else load_object_set(object_set)
     if not osm.objects:
@@ -144,40 +253,30 @@ def pack_bundle(
         missing = [g for g in SAM3_GRAPHS if g not in graphs] + ([] if tokenizer else ["tokenizer.json"])
         raise PackError(f"SAM 3 graphs are incomplete: missing {', '.join(missing)}")
     options = session_options or SessionOptions()
-    prompts = object_set_prompts(osm)
-    arrays = geometry_arrays(osm)
-
-    extractor = DescriptorExtractor(make_session(graphs["dinov3"], options))
-    arrays.update(template_descriptors(osm, extractor, patch_dtype))
-    del extractor  # one graph's session in memory at a time
+    geometry_arrays(osm)  # the set's own checks (same views, model points) before any graph runs
+    rows, generic = describe_objects(osm.objects, graphs["dinov3"], graphs.get("sam3_text") if sam3 else None,
+                                     tokenizer, patch_dtype, options, generic_prompts=osm.generic_prompts)
+    packed = assemble(osm.generic_prompts, generic, rows)
     gate = None
     if reference_descriptor is not None:
         ref = DescriptorExtractor(make_session(Path(reference_descriptor), options))
-        gate = precision_gate(template_descriptors(osm, ref, "float32"), arrays, precision, min_cosine)
+        gate = precision_gate(template_descriptors(osm, ref, "float32"), packed.arrays, precision, min_cosine)
         del ref
-    prototypes = arrays["template_cls"].mean(axis=1)  # g'_c = mean of the N_T class tokens
-    s_dis = cues.s_dis(prototypes)
-
-    if sam3:
-        encoder = TextEncoder(make_session(graphs["sam3_text"], options), tokenizer,
-                              embedding_rows=embedding_table_rows(graphs["sam3_text"]))
-        features, mask = encoder.embed([p.text for p in prompts])
-        arrays["prompt_features"] = features.astype(np.float32)
-        arrays["prompt_mask"] = mask.astype(np.int64)
-
-    objects = [ObjectEntry(obj_id=int(o.info.obj_id), name=o.info.name, index=i, e_app=float(o.e_app),
-                           memory_source=o.memory.source) for i, o in enumerate(osm.objects)]
     return write_packed(
-        out_path, graphs, tokenizer, arrays, objects, prompts, cue_record(s_dis, osm.e_app, osm.g_dis),
+        out_path, graphs, tokenizer, packed.arrays, packed.objects, packed.prompts, packed.cues,
         model_info=model_info, preprocessing=preprocessing, precision=precision, parity=parity,
         extra_manifest={"object_set": {"metadata": osm.metadata, "clon_version": osm.clon_version, "schema": osm.schema},
-                        **({"precision_gate": gate} if gate else {})},
+                        **({"precision_gate": gate} if gate else {}), **(extra_manifest or {})},
+        identities=identities, external_data=external_data,
     )
 
 
-def graph_members(graphs: dict[str, Path]) -> tuple[dict[str, Path], dict]:
+def graph_members(graphs: dict[str, Path], identities: dict[str, dict] | None = None,
+                  external_data: dict[str, list[Path]] | None = None) -> tuple[dict[str, Path], dict]:
     """Bundle members of the graph files (each .onnx with its external-data files beside it) and the
-    manifest's ``graphs`` block (with each graph's input/output signature)."""
+    manifest's ``graphs`` block (with each graph's input/output signature). ``external_data`` names a
+    graph's data files where they are known already (an earlier bundle's manifest), so that path needs
+    no onnx package."""
     files: dict[str, Path] = {}
     specs = {}
     for name, path in graphs.items():
@@ -187,12 +286,14 @@ def graph_members(graphs: dict[str, Path]) -> tuple[dict[str, Path], dict]:
         member = f"models/{path.name}"
         files[member] = path
         extra = []
-        for data in _external_data_files(path):
+        known = (external_data or {}).get(name)
+        for data in (known if known is not None else _external_data_files(path)):
+            data = Path(data)
             if not data.is_file():
                 raise PackError(f"graph {name!r}: external data file {data} is missing")
             files[f"models/{data.name}"] = data
             extra.append(f"models/{data.name}")
-        specs[name] = graph_spec(name, member, extra)
+        specs[name] = graph_spec(name, member, extra, (identities or {}).get(name))
     return files, specs
 
 
@@ -222,9 +323,10 @@ def descriptor_spec(model_info: dict, arrays: dict[str, np.ndarray]) -> Descript
 def write_packed(out_path, graphs: dict[str, Path], tokenizer: Path | None, arrays: dict[str, np.ndarray],
                  objects: list[ObjectEntry], prompts: list[PromptEntry], cue_values: CueRecord, *,
                  model_info: dict, preprocessing: dict | None, precision: str, parity: dict | None = None,
-                 extra_manifest: dict | None = None) -> Path:
+                 extra_manifest: dict | None = None, identities: dict[str, dict] | None = None,
+                 external_data: dict[str, list[Path]] | None = None) -> Path:
     """Write the manifest, graphs and arrays as one bundle: the one writer of the bundle contract."""
-    files, specs = graph_members(graphs)
+    files, specs = graph_members(graphs, identities, external_data)
     if tokenizer is not None:
         files[TOKENIZER_MEMBER] = Path(tokenizer)
     sam3_prep, descriptor_prep = _preprocessing(preprocessing)

@@ -28,6 +28,7 @@ class ExportOptions:
     min_cosine: float | None = None  # precision gate bound; None = quantize.DESCRIPTOR_MIN_COSINE[precision]
     attention: str = "fused"  # = attention.DEFAULT_ATTENTION: "fused" (onnxruntime MultiHeadAttention) or "chunked"
     attn_chunk: int | None = 1024  # = sam3_onnx.DEFAULT_ATTN_CHUNK: query rows per chunked score block; None = unchunked
+    reuse: str | None = None  # an earlier bundle whose graphs are taken as they are where their identity matches
 
     def __post_init__(self) -> None:
         if self.random and (self.sam3 or self.dinov3):
@@ -45,74 +46,155 @@ def _step(msg: str) -> float:
     return time.perf_counter()
 
 
+def reused_graphs(opts: ExportOptions, identities: dict[str, dict]):
+    """The earlier bundle ``opts.reuse`` and the graph groups of it whose identity matches this export's."""
+    from clon.artifacts.bundle import read_bundle
+    from clon.export.graph_identity import matching_groups
+
+    if not opts.reuse:
+        return None, []
+    earlier = read_bundle(opts.reuse)
+    return earlier, matching_groups(earlier.manifest, identities)
+
+
 def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: ExportOptions) -> Path:
     """One model in memory at a time: the descriptor is loaded, exported, checked and released before
     SAM 3 is loaded. Parity computes transformers' outputs (sdpa, 2 prompts at a time), frees the model,
     then runs the graphs one session at a time, so a model and a graph session are never in memory
-    together (full size: peak RSS 5.7 GB, benchmarks/results/cpu_full/export_rss*.json)."""
-    from clon.export.descriptor_backbones import get_descriptor
-    from clon.export.dinov3_onnx import dinov3_preprocessing
-    from clon.export.models import free_model, get_sam3
-    from clon.export.graphs import export_descriptor_graph, export_sam3_graphs
+    together (full size: peak RSS 5.7 GB, benchmarks/results/cpu_full/export_rss*.json). With ``opts.reuse``
+    a graph group whose identity matches the earlier bundle's is taken from it as it is, with its recorded
+    parity, and its model is never loaded."""
+    from clon.export.graph_identity import DESCRIPTOR_GROUP, GROUP_GRAPHS, SAM3_GROUP, export_identities, graph_identities
     from clon.export.pack import pack_bundle
-    from clon.export.parity import check_graphs, dinov3_cases, parity_tokenizer, sam3_cases
-    from clon.export.sam3_onnx import sam3_preprocessing
 
     t0 = _step(f"reading object set {object_set_dir}")
     object_set = load_object_set(object_set_dir)  # fail fast on a bad set or work folder, before loading models
     if opts.workdir:
         check_output_dir(opts.workdir, "--workdir").mkdir(parents=True, exist_ok=True)
-    if opts.random:
+    identities = export_identities(opts)
+    earlier, reuse = reused_graphs(opts, identities)
+    if earlier is not None:
+        kept = [g for group in reuse for g in GROUP_GRAPHS[group]]
+        fresh = [g for group in identities if group not in reuse for g in GROUP_GRAPHS[group]]
+        _step(f"--reuse {earlier.path}: reused {', '.join(kept) or 'no graph'}"
+              f"{'; exported anew (identity differs): ' + ', '.join(fresh) if fresh else ''}")
+    if opts.random and len(reuse) < len(identities):
         what = "DINOv3" if opts.descriptor == "dinov3" else f"SAM 3 (descriptor: {opts.descriptor})"
         _step(f"building {opts.random} random-weight SAM 3{' and DINOv3' if opts.descriptor == 'dinov3' else ''} "
               f"({RANDOM_WARNING if opts.descriptor == 'dinov3' else what})")
-    check = opts.parity_tolerance is not None
     parity: dict = {}
+    graphs: dict[str, Path] = {}
+    external: dict[str, list[Path]] = {}
+    model_info: dict = {}
+    preprocessing: dict = {}
+    tokenizer = reference = None
     with tempfile.TemporaryDirectory(prefix="clon-export-", dir=opts.workdir) as tmp:
         graph_dir = Path(opts.workdir) / "graphs" if opts.workdir else Path(tmp)
-        dinov3 = get_descriptor(opts.descriptor, opts.dinov3, opts.random, opts.seed)  # the smaller model first: fail early
-        _step(f"descriptor: {dinov3.info['name']} from {dinov3.info['source']}"
-              f"{' (RANDOM weights)' if dinov3.info['random_weights'] else ' (real weights)'}")
-        _step(f"exporting the descriptor graph ({opts.precision}) to {graph_dir}")
-        described = export_descriptor_graph(dinov3, graph_dir, precision=opts.precision)
-        cases = dinov3_cases(dinov3) if check else []
-        descriptor_info, descriptor_prep = dinov3.info, dinov3_preprocessing(dinov3)
-        free_model(dinov3, "graph")  # the torch module holds the model: freed before its graph's session and SAM 3
-        if check:
-            _step("parity of the descriptor graph: onnxruntime vs torch on the same inputs")
-            parity.update(check_graphs(cases, described.graphs, opts.parity_tolerance, opts.precision))
-        del cases
+        if reuse:
+            from clon.export.bundle_edit import bundle_graphs, preprocessing_of
 
-        sam3 = get_sam3(opts.sam3, opts.random, opts.seed)
-        t = _step(f"exporting the SAM 3 graphs ({opts.precision}) to {graph_dir}")
-        exported = export_sam3_graphs(sam3, graph_dir, precision=opts.precision, attention=opts.attention,
-                                      attn_chunk=opts.attn_chunk)
-        _step(f"exported {', '.join(exported.graphs)} in {time.perf_counter() - t:.1f} s")
-        if check:
-            t = _step("parity of the SAM 3 graphs: transformers' outputs, then each onnxruntime graph on the same inputs")
-        cases = sam3_cases(sam3, parity_tokenizer(exported)) if check else []
-        sam3_info, sam3_prep = sam3.info, sam3_preprocessing(sam3.model)
-        free_model(sam3)  # before the graphs' sessions
-        if check:
-            parity.update(check_graphs(cases, exported.graphs, opts.parity_tolerance, opts.precision))
-            worst = max((e for g in parity.values() for e in g.values()), default=0.0)
-            _step(f"parity ok (max abs err {worst:.2e}) in {time.perf_counter() - t:.1f} s")
-        del cases
+            kept = bundle_graphs(earlier, [g for group in reuse for g in GROUP_GRAPHS[group]])
+            graphs.update(kept.paths)
+            external.update(kept.external_data)
+            tokenizer = kept.tokenizer
+            parity.update({g: v for g, v in earlier.manifest.parity.items() if g in kept.paths})
+            prep = preprocessing_of(earlier)
+            if DESCRIPTOR_GROUP in reuse:
+                model_info["descriptor"] = earlier.manifest.models.get("descriptor") or earlier.manifest.models.get("dinov3", {})
+                preprocessing["dinov3"] = prep["dinov3"]
+            if SAM3_GROUP in reuse:
+                model_info["sam3"] = earlier.manifest.models.get("sam3", {})
+                preprocessing["sam3"] = prep["sam3"]
+        if DESCRIPTOR_GROUP not in reuse:
+            described = _export_descriptor(opts, graph_dir, parity)
+            graphs.update(described.graphs)
+            model_info["descriptor"], preprocessing["dinov3"] = described.info, described.prep
+            reference = described.fp32_graphs["dinov3"] if opts.precision != "fp32" else None
+        elif opts.precision != "fp32":
+            _step(f"the reused {opts.precision} descriptor graph has no fp32 graph beside it: the precision gate is "
+                  "not run on these templates (export without --reuse to run it)")
+        if SAM3_GROUP not in reuse:
+            exported = _export_sam3(opts, graph_dir, parity)
+            graphs.update(exported.graphs)
+            tokenizer = exported.tokenizer
+            model_info["sam3"], preprocessing["sam3"] = exported.info, exported.prep
 
         t = _step("precomputing prompt embeddings, template descriptors, cue weights; writing bundle")
         path = pack_bundle(
             object_set,
-            {**exported.graphs, **described.graphs},
+            graphs,
             out_path,
-            model_info={"sam3": sam3_info, "descriptor": descriptor_info},
-            tokenizer=exported.tokenizer,
-            preprocessing={"sam3": sam3_prep, "dinov3": descriptor_prep},
+            model_info={"sam3": model_info["sam3"], "descriptor": model_info["descriptor"]},
+            tokenizer=tokenizer,
+            preprocessing={"sam3": preprocessing["sam3"], "dinov3": preprocessing["dinov3"]},
             precision=opts.precision,
             parity=parity,
-            reference_descriptor=described.fp32_graphs["dinov3"] if opts.precision != "fp32" else None,
+            reference_descriptor=reference,
             min_cosine=opts.min_cosine,
+            identities=graph_identities(identities),
+            external_data=external,
         )
         _step(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s total")
     if opts.random:
         _step(RANDOM_WARNING)
     return path
+
+
+@dataclass
+class _Exported:
+    graphs: dict[str, Path]
+    fp32_graphs: dict[str, Path]
+    tokenizer: Path | None
+    info: dict
+    prep: dict
+
+
+def _export_descriptor(opts: ExportOptions, graph_dir: Path, parity: dict) -> _Exported:
+    """Load, export and check the descriptor, then free it (the smaller model first: fail early)."""
+    from clon.export.descriptor_backbones import get_descriptor
+    from clon.export.dinov3_onnx import dinov3_preprocessing
+    from clon.export.graphs import export_descriptor_graph
+    from clon.export.models import free_model
+    from clon.export.parity import check_graphs, dinov3_cases
+
+    check = opts.parity_tolerance is not None
+    dinov3 = get_descriptor(opts.descriptor, opts.dinov3, opts.random, opts.seed)
+    _step(f"descriptor: {dinov3.info['name']} from {dinov3.info['source']}"
+          f"{' (RANDOM weights)' if dinov3.info['random_weights'] else ' (real weights)'}")
+    _step(f"exporting the descriptor graph ({opts.precision}) to {graph_dir}")
+    described = export_descriptor_graph(dinov3, graph_dir, precision=opts.precision)
+    cases = dinov3_cases(dinov3) if check else []
+    info, prep = dinov3.info, dinov3_preprocessing(dinov3)
+    free_model(dinov3, "graph")  # the torch module holds the model: freed before its graph's session and SAM 3
+    if check:
+        _step("parity of the descriptor graph: onnxruntime vs torch on the same inputs")
+        parity.update(check_graphs(cases, described.graphs, opts.parity_tolerance, opts.precision))
+    del cases
+    return _Exported(described.graphs, described.fp32_graphs, None, info, prep)
+
+
+def _export_sam3(opts: ExportOptions, graph_dir: Path, parity: dict) -> _Exported:
+    """Load, export and check SAM 3's four graphs and tokenizer, then free the model."""
+    from clon.export.graphs import export_sam3_graphs
+    from clon.export.models import free_model, get_sam3
+    from clon.export.parity import check_graphs, parity_tokenizer, sam3_cases
+    from clon.export.sam3_onnx import sam3_preprocessing
+
+    check = opts.parity_tolerance is not None
+    sam3 = get_sam3(opts.sam3, opts.random, opts.seed)
+    t = _step(f"exporting the SAM 3 graphs ({opts.precision}) to {graph_dir}")
+    exported = export_sam3_graphs(sam3, graph_dir, precision=opts.precision, attention=opts.attention,
+                                  attn_chunk=opts.attn_chunk)
+    _step(f"exported {', '.join(exported.graphs)} in {time.perf_counter() - t:.1f} s")
+    if check:
+        t = _step("parity of the SAM 3 graphs: transformers' outputs, then each onnxruntime graph on the same inputs")
+    cases = sam3_cases(sam3, parity_tokenizer(exported)) if check else []
+    info, prep = sam3.info, sam3_preprocessing(sam3.model)
+    free_model(sam3)  # before the graphs' sessions
+    if check:
+        new = check_graphs(cases, exported.graphs, opts.parity_tolerance, opts.precision)
+        parity.update(new)
+        worst = max((e for g in new.values() for e in g.values()), default=0.0)
+        _step(f"parity ok (max abs err {worst:.2e}) in {time.perf_counter() - t:.1f} s")
+    del cases
+    return _Exported(exported.graphs, exported.fp32_graphs, exported.tokenizer, info, prep)

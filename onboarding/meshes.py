@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from clon.artifacts import object_set as osf
 from clon.artifacts.object_set import ObjectInfo
 from clon.errors import ClonError
+from clon.fileio import write_bytes_atomic
 
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")
@@ -64,6 +66,7 @@ class ObjectModel:
     mesh: object  # trimesh.Trimesh, millimetres, ColorVisuals
     source: Path
     units: str
+    bop_entry: dict | None = None  # its models_info.json entry verbatim, for a BOP models folder input
 
 
 def units_scale(units: str) -> float:
@@ -271,7 +274,7 @@ def load_bop_models(folder: Path, units: str = "mm", names: list[str] | None = N
         else:
             bmin, bsize = b[0], b[1] - b[0]
         name = names[i] if names else str(entry.get("name") or f"obj_{obj_id:06d}")
-        models.append(ObjectModel(ObjectInfo(obj_id, name, diameter, bmin, bsize), mesh, ply, units))
+        models.append(ObjectModel(ObjectInfo(obj_id, name, diameter, bmin, bsize), mesh, ply, units, dict(entry)))
         check_scale(models[-1].info, ply, units)
     return models
 
@@ -301,3 +304,68 @@ def load_object_inputs(inputs: list[str | Path], units: str = "mm", names: list[
             raise ObjectInputError(f"give either one BOP models folder or mesh files, not both: {', '.join(map(str, paths))}")
         return load_bop_models(dirs[0], units, names)
     return load_mesh_files(paths, units, names)
+
+
+# ----------------------------------------------------------------------------------------------
+# The set's BOP models folder: one writer for every input kind (mesh files, a BOP folder, the sample)
+
+SYMMETRY_KEYS = ("symmetries_discrete", "symmetries_continuous")
+
+
+def _scaled_symmetries(entry: dict, scale: float) -> dict:
+    """BOP symmetries with their lengths in mm: discrete 4x4 row-major transforms (translation in the last
+    column), continuous ``{"axis", "offset"}`` (offset a point in model units); axes and rotations unitless."""
+    out = {}
+    if "symmetries_discrete" in entry:
+        mats = []
+        for t in entry["symmetries_discrete"]:
+            m = np.asarray(t, np.float64).reshape(4, 4).copy()
+            m[:3, 3] *= scale
+            mats.append([float(x) for x in m.reshape(-1)])
+        out["symmetries_discrete"] = mats
+    if "symmetries_continuous" in entry:
+        out["symmetries_continuous"] = [{**s, "offset": [float(x) * scale for x in s.get("offset", [0, 0, 0])]}
+                                        for s in entry["symmetries_continuous"]]
+    return out
+
+
+def models_info_entry(model: ObjectModel) -> dict:
+    """The object's BOP ``models_info.json`` entry in mm: a BOP input's own entry unchanged (symmetries
+    included), else diameter, min_* and size_* from the mesh as onboarded (symmetries unknown: none written)."""
+    if model.bop_entry is not None and model.units == "mm":
+        return dict(model.bop_entry)
+    i = model.info
+    entry = {"diameter": round(float(i.diameter_mm), 6),
+             "min_x": float(i.bbox_min_mm[0]), "min_y": float(i.bbox_min_mm[1]), "min_z": float(i.bbox_min_mm[2]),
+             "size_x": float(i.bbox_size_mm[0]), "size_y": float(i.bbox_size_mm[1]), "size_z": float(i.bbox_size_mm[2])}
+    if model.bop_entry is not None:
+        with_units = {k: v for k, v in model.bop_entry.items() if k not in entry and k not in SYMMETRY_KEYS}
+        return {**entry, **_scaled_symmetries(model.bop_entry, units_scale(model.units)), **with_units}
+    return {**entry, "name": i.name}
+
+
+def model_ply_bytes(model: ObjectModel) -> bytes:
+    """The mesh as onboarded (mm, vertex colours: textures baked, a colourless mesh in the grey it was
+    rendered in) as a binary PLY."""
+    try:
+        return model.mesh.export(file_type="ply", encoding="binary")
+    except Exception as exc:  # trimesh raises assorted types on meshes it cannot serialise
+        raise ObjectInputError(f"object {model.info.obj_id} ({model.source}): could not write its PLY: {exc}") from exc
+
+
+def write_models_folder(models_dir: str | Path, models: list[ObjectModel], kept: dict[str, dict] | None = None) -> Path:
+    """Write a BOP models folder: ``obj_XXXXXX.ply`` (mm) + ``models_info.json`` for ``models``, plus the
+    ``kept`` entries (id -> entry) of objects already there, whose files are left untouched. PLYs of any
+    other id are deleted; a file whose bytes would not change is not rewritten."""
+    models_dir = Path(models_dir)
+    models_dir.mkdir(parents=True, exist_ok=True)
+    info = dict(kept or {})
+    for m in models:
+        oid = int(m.info.obj_id)
+        ply = models_dir / f"obj_{oid:06d}.ply"
+        data = model_ply_bytes(m)
+        if not (ply.is_file() and ply.read_bytes() == data):
+            write_bytes_atomic(ply, data)
+        info[str(oid)] = models_info_entry(m)
+    osf.write_models_info(models_dir, info, keep_ply={int(k) for k in info})
+    return models_dir

@@ -3,6 +3,11 @@
 Resumable: each object is written atomically with a fingerprint of its inputs and settings; a re-run
 reuses every object whose fingerprint matches and redoes the rest. The manifest is removed at the start
 and written last, so an interrupted run never leaves a folder that looks finished.
+
+Into a set that already holds objects, what happens is explicit (:func:`plan_ids`): the same objects
+again resume (or re-render with changed settings); ``add`` appends (new ids after the largest, the others
+untouched); ``replace`` swaps one object keeping its id; anything else is refused, naming what is there.
+The set's BOP ``models/`` folder is rewritten to list exactly the set's objects.
 """
 
 from __future__ import annotations
@@ -19,10 +24,11 @@ from tqdm import tqdm
 from clon import __version__
 from clon.artifacts import object_set as osf
 from clon.artifacts.object_set import ObjectSetMemory, OnboardedObject
+from clon.display import printable
 from clon.errors import ClonError
 from clon.onboarding import linguistic_memory as lm
 from clon.onboarding import vlm
-from clon.onboarding.meshes import ObjectModel, load_object_inputs
+from clon.onboarding.meshes import ObjectModel, load_object_inputs, write_models_folder
 from clon.artifacts import cue_weights as cues
 from clon.onboarding.render import (DISTANCE_PER_DIAMETER, LINEMOD_K, TEMPLATE_HEIGHT, TEMPLATE_WIDTH, SceneRenderer,
                                     render_templates)
@@ -46,6 +52,8 @@ class OnboardConfig:
     n_points: int = N_MODEL_POINTS
     previews: bool = True
     progress: bool = True
+    add: bool = False  # append to the set's objects (ids after the largest one)
+    replace: str | None = None  # name or id of the one object the single input replaces (its id kept)
 
 
 @dataclass
@@ -105,6 +113,59 @@ def onboard_object(model: ObjectModel, index: int, backend, config: OnboardConfi
     return obj, timing[0].seconds
 
 
+def _same_object(record: dict, model: ObjectModel, digest: str) -> bool:
+    """An existing object is the input again: same name, and the same mesh bytes where the set recorded them."""
+    return record.get("name") == model.info.name and record.get("mesh_sha256", digest) == digest
+
+
+def plan_ids(models: list[ObjectModel], existing: list[dict], config: OnboardConfig, set_dir: Path) -> list[dict]:
+    """Give every input model its obj_id in the set (changes ``model.info.obj_id``); returns the existing
+    objects kept as they are. Refuses, naming the set's objects, an onboarding that would silently change them."""
+    digests = [_file_digest(m.source) for m in models]
+    by_id = {int(r["obj_id"]): r for r in existing}
+    if config.replace is not None:
+        if len(models) != 1:
+            raise OnboardingError(f"--replace {printable(config.replace, limit=60)} takes exactly one object, "
+                                  f"got {len(models)}")
+        target = osf.find_object(set_dir, existing, config.replace)
+        models[0].info.obj_id = int(target["obj_id"])
+        return [r for r in existing if int(r["obj_id"]) != models[0].info.obj_id]
+    if config.add and existing:
+        next_id = max(by_id) + 1
+        taken: set[int] = set()
+        for m, digest in zip(models, digests):
+            same = [r for r in existing if r.get("name") == m.info.name]
+            if same and not _same_object(same[0], m, digest):
+                raise OnboardingError(f"{set_dir} already holds an object named '{printable(m.info.name, limit=60)}' "
+                                      f"(id {same[0]['obj_id']}) made from another mesh: pass --replace "
+                                      f"{printable(m.info.name, limit=60)} to swap it, or --names to add it under another name")
+            if same:  # the same input added again (e.g. a re-run of an interrupted --add): it keeps its id
+                m.info.obj_id = int(same[0]["obj_id"])
+            else:
+                m.info.obj_id, next_id = next_id, next_id + 1
+            if m.info.obj_id in taken:
+                raise OnboardingError(f"the inputs give two objects named '{printable(m.info.name, limit=60)}'; "
+                                      "pass --names to tell them apart")
+            taken.add(m.info.obj_id)
+        return [r for r in existing if int(r["obj_id"]) not in taken]
+    # the same ids and names again: a resume, or a re-render of edited meshes / changed settings (fingerprints)
+    names = {m.info.obj_id: m.info.name for m in models}
+    differ = [r for r in existing if names.get(int(r["obj_id"])) != r.get("name")]
+    if differ:
+        raise OnboardingError(f"{set_dir} already holds other objects ({osf.describe_objects(existing)}); pass --add to "
+                              "append the inputs to them, or --replace NAME to swap one object (`clon objects list` "
+                              "shows them, `clon objects remove` drops one)")
+    return []
+
+
+def _check_set_settings(manifest: dict | None, config: OnboardConfig, set_dir: Path) -> None:
+    """An object added to a set is described with the set's own metadata tag (paper Rule 2 is set-level)."""
+    if manifest is not None and (config.add or config.replace is not None) \
+            and (manifest.get("metadata") or None) != (config.metadata or None):
+        raise OnboardingError(f"{set_dir} was onboarded with --metadata {printable(manifest.get('metadata'), limit=60)!r}, "
+                              f"this run gives {printable(config.metadata, limit=60)!r}: pass the set's tag")
+
+
 def _summary(obj: OnboardedObject) -> OnboardedObject:
     return OnboardedObject(info=obj.info, templates=None, memory=obj.memory, model_points_mm=None, e_app=obj.e_app)
 
@@ -114,10 +175,18 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
     import warnings
 
     out = Path(config.out)
+    if config.add and config.replace is not None:
+        raise OnboardingError("give either --add or --replace NAME, not both")
     models = load_object_inputs(inputs, config.units, config.names)
     ids = [m.info.obj_id for m in models]
     if len(set(ids)) != len(ids):
         raise OnboardingError(f"duplicate object ids in the input: {ids}")
+    manifest = osf.read_manifest(out) if (out / osf.MANIFEST).is_file() else None
+    existing = osf.existing_objects(out)
+    if config.replace is not None and not existing:
+        raise OnboardingError(f"--replace {printable(config.replace, limit=60)}: {out} holds no onboarded objects to replace")
+    _check_set_settings(manifest, config, out)
+    kept = plan_ids(models, existing, config, out)
     backend = vlm.parse_vlm_spec(config.vlm)
     vlm_extra = ""
     if isinstance(backend, vlm.JsonMemory):
@@ -133,8 +202,8 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
     if todo and backend is not None:
         backend.check()  # e.g. VLM server down -> error before any rendering
 
-    report = OnboardReport(out=out, memory=None)
-    summaries: list[OnboardedObject] = []
+    report = OnboardReport(out=out, memory=None, reused=[int(r["obj_id"]) for r in kept])  # kept as they are
+    summaries: list[OnboardedObject] = [osf.read_object_summary(out, int(r["obj_id"])) for r in kept]
     renderer = None
     try:
         bar = tqdm(list(enumerate(models)), desc="onboarding", unit="obj", disable=not config.progress)
@@ -159,7 +228,8 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
                 if config.progress:
                     tqdm.write(f"warning: {w.message}")
             osf.save_object(out, obj, fingerprint=prints[oid], previews=config.previews,
-                            extra={"source": str(model.source), "units": model.units, "render_seconds": round(seconds, 3)})
+                            extra={"source": str(model.source), "units": model.units, "render_seconds": round(seconds, 3),
+                                   "mesh_sha256": _file_digest(model.source)})
             report.rendered.append(oid)
             report.render_seconds[oid] = seconds
             summaries.append(_summary(obj))
@@ -168,14 +238,27 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
         if renderer is not None:
             renderer.close()
 
-    g = cues.g_dis(np.stack([m.info.bbox_size_mm for m in models]))
-    e = float(np.mean([s.e_app for s in summaries]))  # every object has the same N_T views
+    summaries.sort(key=lambda o: o.info.obj_id)
+    keep_ids = {o.info.obj_id for o in summaries}
+    old_info = osf.read_models_info(out)
+    missing = sorted(int(r["obj_id"]) for r in kept if str(r["obj_id"]) not in old_info)
+    if missing:
+        report.warnings.append(f"{out / osf.MODELS_DIR} has no model of objects {missing} (onboarded before sets had "
+                               "a models folder): re-run their onboarding, or `clon synth --models` will leave them out")
+    write_models_folder(out / osf.MODELS_DIR, models, kept={k: v for k, v in old_info.items() if int(k) in keep_ids})
+    osf.remove_stray_objects(out, keep_ids)
+    e, g = osf.set_statistics(summaries)
+    earlier = manifest if manifest is not None and kept else None  # add/replace: the set-level fields stay
+    generic = tuple(earlier["generic_prompts"]) if earlier and "generic_prompts" in earlier else lm.generic_prompts_for(backend)
     memory = ObjectSetMemory(objects=summaries, e_app=e, g_dis=g, metadata=config.metadata,
-                             generic_prompts=lm.generic_prompts_for(backend), clon_version=__version__)
+                             generic_prompts=generic, clon_version=__version__)
+    settings = (earlier or {}).get("onboarding")
+    prior_inputs = [str(p) for p in settings.get("inputs", [])] if isinstance(settings, dict) else []
 
     osf.write_manifest(out, memory, extra={"onboarding": {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "inputs": [str(p) for p in inputs], "units": config.units, "vlm": config.vlm or "fallback",
+        "inputs": [*prior_inputs, *(str(p) for p in inputs if str(p) not in prior_inputs)],
+        "units": config.units, "vlm": config.vlm or "fallback",
         "image_size": [TEMPLATE_WIDTH, TEMPLATE_HEIGHT], "K": LINEMOD_K.tolist(),
         "camera_distance": f"{config.distance_mm} mm" if config.distance_mm else f"{DISTANCE_PER_DIAMETER} x diameter",
         "viewpoints": "icosphere level 1 (42), cameras look at the 3D box centre",

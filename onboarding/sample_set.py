@@ -3,21 +3,20 @@
 Each object is read through its URDF (mesh file, per-axis scale, visual origin, rgba colour), so the
 units and look match what pybullet shows. Output follows BOP: ``obj_XXXXXX.ply`` in mm with vertex
 colours (textures baked), origin at the 3D box centre, ``models_info.json`` with diameter, min_* and
-size_* (plus a ``name`` field, which BOP readers ignore).
+size_* (plus a ``name`` field, which BOP readers ignore), written by the same writer as every onboarded
+set's ``models/`` folder (:func:`clon.onboarding.meshes.write_models_folder`).
 """
 
 from __future__ import annotations
 
-import json
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from clon.fileio import write_bytes_atomic
 from clon.errors import ClonError
-from clon.onboarding.meshes import info_from_mesh, load_mesh_mm
+from clon.onboarding.meshes import ObjectModel, info_from_mesh, load_mesh_mm, write_models_folder
 
 
 @dataclass(frozen=True)
@@ -105,18 +104,8 @@ def write_pybullet_sample(out_dir: Path, names: list[str] | None = None) -> Path
     unknown = set(names or ()) - {o.name for o in PYBULLET_OBJECTS}
     if unknown:
         raise SampleSetError(f"unknown sample objects {sorted(unknown)}: available {[o.name for o in PYBULLET_OBJECTS]}")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    info = {}
+    models = []
     for i, obj in enumerate(chosen, start=1):
         mesh = convert_sample(obj, data_dir)
-        write_bytes_atomic(out_dir / f"obj_{i:06d}.ply", mesh.export(file_type="ply"))
-        oi = info_from_mesh(i, obj.name, mesh)
-        info[str(i)] = {
-            "diameter": round(oi.diameter_mm, 6),
-            "min_x": float(oi.bbox_min_mm[0]), "min_y": float(oi.bbox_min_mm[1]), "min_z": float(oi.bbox_min_mm[2]),
-            "size_x": float(oi.bbox_size_mm[0]), "size_y": float(oi.bbox_size_mm[1]), "size_z": float(oi.bbox_size_mm[2]),
-            "name": obj.name,
-        }
-    write_bytes_atomic(out_dir / "models_info.json", json.dumps(info, indent=2).encode())
-    return out_dir
+        models.append(ObjectModel(info_from_mesh(i, obj.name, mesh), mesh, data_dir / obj.urdf, "mm"))
+    return write_models_folder(out_dir, models)

@@ -15,10 +15,12 @@ import sys
 import time
 from dataclasses import asdict
 
+from clon import cli_args
 from clon.errors import ClonError
 from clon.fileio import write_image_atomic
 from clon.robot.feetech.control_table import BAUDRATES
 from clon.robot.so101 import SO101_MOTORS
+from clon.runtime.cli import MAX_KEPT_PER_PROMPT
 
 BAUD_HELP = "bus baud rate (SO-101 default 1000000)"
 
@@ -149,7 +151,7 @@ def _add_pick(rsub) -> None:
     det.add_argument("--server", help="URL of a `clon serve` detection server")
     p.add_argument("--sim", action="store_true",
                    help="the MuJoCo SO-101 twin (the 'sim' extra): rendered RGB-D frame, table calibration from its "
-                        "ArUco board, physics behind a simulated bus; --object block|box|duck. Detection by the CLON "
+                        "ArUco board, physics behind a simulated bus; --object block|box|duck or one of --objects SET. Detection by the CLON "
                         "runtime with --bundle, else a labelled ground-truth mask. Without MuJoCo: a synthetic "
                         "frame and a labelled colour stand-in")
     p.add_argument("--sim-target", type=float, nargs=2, default=(0.22, 0.17), metavar=("X", "Y"),
@@ -158,6 +160,19 @@ def _add_pick(rsub) -> None:
                    help="the object's turn on the table (deg, MuJoCo --sim only)")
     p.add_argument("--sim-loss", type=_rate, default=0.0, metavar="P",
                    help="--sim only: drop each status packet with probability P (a noisy bus; retries recover)")
+    p.add_argument("--objects", metavar="SET",
+                   help="MuJoCo --sim: an onboarded object set whose meshes (SET/models/obj_XXXXXX.ply) the scene can "
+                        "hold, each with convex collision pieces matching the rendered mesh")
+    p.add_argument("--density", type=cli_args.positive_float(25000.0), default=500.0, metavar="KG_M3",
+                   help="MuJoCo --sim: the object's density; its mass is density x mesh volume (default 500 kg/m^3)")
+    p.add_argument("--sim-up", default="+z", choices=("+x", "-x", "+y", "-y", "+z", "-z"),
+                   help="MuJoCo --sim with --objects: the model axis that points up on the table (default +z, BOP)")
+    p.add_argument("--record", metavar="FILE.mp4", help="MuJoCo --sim: write the overhead camera's view of the pick")
+    p.add_argument("--record-every", type=cli_args.int_range(1, 1000, what="a goal count"), default=2, metavar="N",
+                   help="--record: one frame every N goals (default 2)")
+    p.add_argument("--kept-per-prompt", type=cli_args.positive_float(MAX_KEPT_PER_PROMPT), default=None, metavar="K",
+                   help="--bundle: calibrate the SAM 3 score threshold on the frame so ~K queries per prompt pass (as "
+                        "`clon detect --kept-per-prompt`: for random-weight bundles, whose scores never reach 0.5)")
     _add_port(p, required=False)
     p.add_argument("--calibration", help="LeRobot calibration JSON of the arm (--sim: nominal)")
     p.add_argument("--table", help="table calibration from `table-calibrate` (--sim: from the synthetic frame)")

@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from clon import decode_check
 from clon.artifacts.bundle import read_bundle
+from clon.display import printable
 from clon.errors import ClonError
 from clon.robot.camera import capture_frame
 from clon.robot.feetech.bus import FeetechBus
@@ -42,21 +43,42 @@ from clon.robot.pick import (
 from clon.robot.sim.arm import SimArmUnavailable, so101_mjcf
 from clon.robot.sim.bus import SimBus
 from clon.robot.sim.mujoco_gl import import_mujoco
-from clon.robot.sim.mujoco_scene import sim_object
-from clon.robot.sim.pick import ORACLE_LABEL, run_sim_pick, summary_line
+from clon.robot.sim.mujoco_scene import objects_from_set, sim_object
+from clon.robot.sim.object_mesh import DEFAULT_DENSITY
+from clon.robot.sim.pick import ORACLE_LABEL, PickRecorder, run_sim_pick, summary_line
 from clon.robot.sim.runtime import runtime_detector
 from clon.robot.sim.scene import SIM_BASE, ColourStandInDetector, SimScene, render_scene
 from clon.robot.table_calibration import DEFAULT_LAYOUT, BaseToTable, TableCalibration, calibrate_table
 from clon.runtime.client import DetectionClient
+from clon.runtime.config import DetectorConfig
 from clon.runtime.detector import Detector
 
 
-def detection_source(bundle: str | None = None, server: str | None = None) -> tuple[DetectionSource, str]:
-    """The runtime's detector behind one callable ``rgb -> list[dict]`` (records: name, bbox, score)."""
+def bundle_objects(bundle: str) -> tuple[str, ...]:
+    """The object names a bundle detects (its manifest's objects)."""
+    return tuple(o.name for o in read_bundle(bundle).manifest.objects)
+
+
+def require_bundle_object(bundle: str, name: str) -> None:
+    """Refuse, before anything moves, an --object the bundle has no templates or phrases for, naming its objects."""
+    names = bundle_objects(bundle)
+    if name.strip().lower() not in {n.strip().lower() for n in names}:
+        raise ClonError(f"bundle {printable(bundle)} has no object {printable(name)!r}; it has: "
+                        f"{', '.join(printable(n) for n in names)}")
+
+
+def detection_source(bundle: str | None = None, server: str | None = None,
+                     kept_per_prompt: float | None = None) -> tuple[DetectionSource, str]:
+    """The runtime's detector behind one callable ``rgb -> list[dict]`` (records: name, bbox, score);
+    ``kept_per_prompt`` calibrates the SAM 3 threshold on the first frame (``DetectorConfig.kept_per_prompt``)."""
     if bundle:
-        det = Detector.from_bundle(bundle)
+        cfg = DetectorConfig() if kept_per_prompt is None else DetectorConfig(kept_per_prompt=kept_per_prompt)
+        det = Detector.from_bundle(bundle, cfg)
         return (lambda rgb: det(rgb).to_records(with_masks=True)), bundle_label(bundle, det.random_weights, det.source)
     if server:
+        if kept_per_prompt is not None:
+            raise ClonError("--kept-per-prompt calibrates a local bundle's SAM 3 threshold; the server keeps its own "
+                            "(start `clon serve --kept-per-prompt K`)")
         client = DetectionClient(server)
         return (lambda rgb: client.detect(rgb, with_masks=True)), f"CLON detection server {server}"
     raise ClonError("no detector: pass --bundle BUNDLE (local) or --server URL (remote), or --sim")
@@ -135,11 +157,14 @@ def mujoco_available() -> bool:
     return True
 
 
-def sim_detection_source(bundle: str, frame: dict) -> tuple[DetectionSource, str]:
+def sim_detection_source(bundle: str, frame: dict, kept_per_prompt: float | None = None) -> tuple[DetectionSource, str]:
     """The runtime on a bundle for the MuJoCo --sim: its SAM 3 proposals, or where the bundle has no SAM 3
     graphs, the renderer's masks as class-agnostic proposals (the runtime still names and scores them)."""
     if read_bundle(bundle).manifest.has_sam3:
-        return detection_source(bundle=bundle)
+        return detection_source(bundle=bundle, kept_per_prompt=kept_per_prompt)
+    if kept_per_prompt is not None:
+        raise ClonError(f"--kept-per-prompt: bundle {printable(bundle)} has no SAM 3 graphs, so there is no SAM 3 "
+                        "threshold to calibrate; drop it")
     return runtime_detector(bundle, frame)
 
 
@@ -149,15 +174,21 @@ def run_mujoco_pick(args, cfg) -> int:
     if unused:
         raise ClonError(f"{', '.join(unused)}: not used by the MuJoCo --sim, which renders its own RGB-D frame and "
                         "calibrates the table from the ArUco board in it; drop them")
-    sim_object(args.object)  # an object the scene does not have: refused before anything is printed
+    objects = objects_from_set(args.objects, getattr(args, "sim_up", "+z")) if getattr(args, "objects", None) else None
+    sim_object(args.object, objects)  # an object the scene does not have: refused before anything is printed
+    if args.bundle:
+        require_bundle_object(args.bundle, args.object)
+    record = PickRecorder(args.record, getattr(args, "record_every", 2)) if getattr(args, "record", None) else None
     cal = load_calibration(args.calibration) if args.calibration else default_calibration()
     detect = label = None
     frame: dict = {}
     if args.bundle:
-        detect, label = sim_detection_source(args.bundle, frame)
+        detect, label = sim_detection_source(args.bundle, frame, getattr(args, "kept_per_prompt", None))
     print(f"detector: {label or ORACLE_LABEL}")
-    print(f"MuJoCo SO-101 twin: the {args.object} at table {tuple(args.sim_target)} m, turned {args.sim_yaw:g} deg; "
-          "the motors are MuJoCo joints behind a simulated Feetech bus")
+    density = getattr(args, "density", DEFAULT_DENSITY)
+    print(f"MuJoCo SO-101 twin: the {printable(args.object)} at table {tuple(args.sim_target)} m, turned "
+          f"{args.sim_yaw:g} deg (mesh objects: density {density:g} kg/m^3); the motors are MuJoCo joints behind a "
+          "simulated Feetech bus")
     bar = None
 
     def on_step(i: int, phase: str) -> None:
@@ -171,12 +202,15 @@ def run_mujoco_pick(args, cfg) -> int:
         res = run_sim_pick(args.object, tuple(args.sim_target), tuple(args.place), cal, cfg, args.sim_yaw, detect, label,
                            args.min_score, log=print, on_step=on_step,
                            grasp_yaw_deg=args.grasp_yaw, roll_deg=args.yaw, grasp_height=args.grasp_height,
-                           link_loss=args.sim_loss, dry_run=args.dry_run, frame_out=frame)
+                           link_loss=args.sim_loss, dry_run=args.dry_run, frame_out=frame, objects=objects,
+                           density=density, record=record)
     finally:
         if bar is not None:
             bar.close()
     if res.cause:
         print(f"stopped: {res.detail}")
+    if record is not None:
+        print(f"recorded {record.frames} frames of the overhead camera -> {printable(str(record.path))}")
     print(summary_line(res))
     return 0 if res.success or res.dry_run else 1
 
@@ -207,7 +241,8 @@ def _kinematic_sim_setup(args) -> _PickSetup:
     table = TableCalibration.load(args.table) if args.table else calibrate_table(frame, DEFAULT_LAYOUT)
     base = BaseToTable.load(args.base) if args.base else SIM_BASE
     if args.bundle:
-        detect, label = detection_source(bundle=args.bundle)
+        require_bundle_object(args.bundle, args.object)
+        detect, label = detection_source(bundle=args.bundle, kept_per_prompt=getattr(args, "kept_per_prompt", None))
     else:
         detect = ColourStandInDetector(args.object)
         label = f"STAND-IN: {ColourStandInDetector.label}; pass --bundle for the CLON runtime"
@@ -237,7 +272,9 @@ def _arm_setup(args) -> _PickSetup:
         print(f"calibration: {note}")
     table = TableCalibration.load(args.table)
     base = BaseToTable.load(args.base)
-    detect, label = detection_source(args.bundle, args.server)
+    if args.bundle:
+        require_bundle_object(args.bundle, args.object)
+    detect, label = detection_source(args.bundle, args.server, getattr(args, "kept_per_prompt", None))
     frame = capture_frame(args.image, args.camera)
     bus = FeetechBus(args.port, baudrate=args.baudrate, calibration=cal) if args.port else None
     return _PickSetup(cal, table, base, detect, label, frame, bus)

@@ -53,6 +53,11 @@ RUN = {
     "clon robot pick --sim --object box --place 0.33 0.10": "run",
     "clon robot pick --sim --object duck --place 0.30 0.10": "run",
     "clon bundle check-engine objects.clon": "run",
+    "clon objects list objects/": "run",
+    "clon bundle remove objects.clon teddy --out four.clon": "run",
+    "clon bundle add four.clon --objects objects/ --name teddy --out five.clon": "run",
+    "clon detect --bundle five.clon data/test/000001/rgb/000000.png --out dets_five.json --kept-per-prompt 10": "run",
+    "clon robot pick --sim --objects objects/ --object lego --place 0.30 0.10 --dry-run": "run",
     # runs until Ctrl-C (tests/test_robot_bus.py drives the simulated bus)
     "clon robot sim-bus": "help",
 }
@@ -162,6 +167,10 @@ def test_readme_command_runs(command, workspace):
     if argv[0] == "detect":  # --kept-per-prompt: the random bundle's lines detect something for eval/ablate to score
         dets = loads_json_strict((workspace / argv[argv.index("--out") + 1]).read_text())
         assert isinstance(dets, list) and len(dets) > 0, f"{command}: 0 detections\n{proc.stdout[-2000:]}"
+    if argv[:2] in (["bundle", "add"], ["bundle", "remove"]):  # the edit names what moved and keeps every graph
+        name = argv[argv.index("--name") + 1] if "--name" in argv else argv[3]
+        assert f"{'added' if argv[1] == 'add' else 'removed'}: {name}" in proc.stdout, proc.stdout
+        assert "graphs kept byte for byte" in proc.stdout, proc.stdout
     if argv[0] in ("eval", "ablate"):  # a random-weight bundle: every output says so
         outs = [p for p in (workspace / argv[argv.index("--out") + 1]).glob("*.json") if p.name.startswith(("scores_", "ablation_"))]
         assert outs

@@ -14,14 +14,17 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from clon.display import printable
 from clon.errors import ClonError
 from clon.robot.sim.mujoco_gl import import_mujoco
+from clon.robot.sim.object_mesh import DEFAULT_DENSITY, MAX_DENSITY, MeshBody, load_mesh_body, set_meshes
 from clon.robot.sim.arm import so101_mjcf
 from clon.robot.sim.scene import SIM_BASE
 from clon.robot.table_calibration import DEFAULT_LAYOUT, BaseToTable, MarkerLayout
@@ -43,13 +46,14 @@ class SimSceneError(ClonError):
 
 @dataclass(frozen=True)
 class SimObject:
-    """An object the scene can hold: a mesh (OBJ, Y-up as exported by Collada/pybullet) or the scene's block."""
+    """An object the scene can hold: a mesh file (``pybullet_data:FILE`` for one shipped in the pybullet wheel)
+    turned so its ``up`` axis points up, or (mesh None) pick_scene.xml's 4 cm block."""
 
     name: str
     mesh: str | None  # None = pick_scene.xml's 4 cm block
-    scale: float = 1.0
-    rgba: tuple[float, float, float, float] = (0.6, 0.3, 0.6, 1.0)
-    mass: float = 0.1  # kg
+    scale: float = 1.0  # mesh units -> m (BOP models are in mm: 0.001)
+    rgba: tuple[float, float, float, float] = (0.6, 0.3, 0.6, 1.0)  # used where the mesh has no vertex colours
+    up: str = "+z"  # the model axis that points up on the table (BOP models: +z)
 
 
 def _pybullet_mesh(file: str) -> str:
@@ -60,21 +64,34 @@ def _pybullet_mesh(file: str) -> str:
     return str(Path(pybullet_data.getDataPath()) / file)
 
 
-# The pybullet wheel's duck (duck_vhacd.obj, the collision mesh of duck_vhacd.urdf), scaled to 6.6 x 4.6 cm
-# on the table and 6.2 cm tall so the SO-101's jaws (about 10 cm apart when 70 % open) can close across it.
+def mesh_path(mesh: str) -> str:
+    return _pybullet_mesh(mesh.split(":", 1)[1]) if mesh.startswith("pybullet_data:") else mesh
+
+
+# The pybullet wheel's duck (duck.obj, the visual mesh of duck_vhacd.urdf; Y-up), scaled to 6.6 x 4.6 cm on the
+# table and 6.2 cm tall so the SO-101's jaws (about 10 cm apart when 70 % open) can close across it.
 SIM_OBJECTS: dict[str, SimObject] = {
     "block": SimObject("block", None),
     "box": SimObject("box", None),  # the same 4 cm block, under the name the synthetic stand-in frame uses
-    "duck": SimObject("duck", "duck_vhacd.obj", 0.04, (1.0, 0.85, 0.1, 1.0), 0.05),
+    "duck": SimObject("duck", "pybullet_data:duck.obj", 0.04, (1.0, 0.85, 0.1, 1.0), "+y"),
 }
 
 
-def sim_object(name: str) -> SimObject:
-    """The scene object called ``name`` (case and spaces ignored); a one-line error naming the others."""
+def objects_from_set(set_dir, up: str = "+z") -> dict[str, SimObject]:
+    """The meshes of an onboarded object set (``SET/models/obj_XXXXXX.ply``, BOP: mm, +z up unless ``up``)."""
+    return {name: SimObject(name, str(path), 0.001, up=up) for name, path in set_meshes(set_dir).items()}
+
+
+def sim_object(name: str, objects: Mapping[str, SimObject] | None = None) -> SimObject:
+    """The scene object called ``name`` (case and spaces ignored) among the built-in ones and ``objects`` (which
+    take precedence); a one-line error naming them all."""
+    catalogue = {k.strip().lower(): v for k, v in {**SIM_OBJECTS, **(objects or {})}.items()}
     key = name.strip().lower()
-    if key not in SIM_OBJECTS:
-        raise SimSceneError(f"--object {name!r}: the MuJoCo scene has {sorted(SIM_OBJECTS)}")
-    return SIM_OBJECTS[key]
+    if key not in catalogue:
+        hint = "" if objects else "; pass --objects SET for an onboarded object set's meshes"
+        raise SimSceneError(f"--object {printable(name)!r}: the MuJoCo scene has "
+                            f"{', '.join(printable(k) for k in sorted(catalogue))}{hint}")
+    return catalogue[key]
 
 
 def board_texture(layout: MarkerLayout = DEFAULT_LAYOUT, ppm: float = BOARD_PPM,
@@ -129,17 +146,40 @@ def render_rgb_depth_mask(renderer, data, camera, geom_id: int) -> tuple[np.ndar
 
 
 class MujocoTableScene:
-    """The compiled scene (``model``) and its overhead camera. ``object_name`` is a key of ``SIM_OBJECTS``."""
+    """The compiled scene (``model``) and its overhead camera. ``object_name`` is a key of ``SIM_OBJECTS`` or of
+    ``objects`` (e.g. ``objects_from_set``); a mesh object's mass is ``density`` (kg/m^3) x its volume."""
 
     def __init__(self, object_name: str = "block", base: BaseToTable = SIM_BASE,
-                 layout: MarkerLayout = DEFAULT_LAYOUT, image_size: tuple[int, int] = IMAGE_SIZE) -> None:
-        self.obj = sim_object(object_name)
-        self.base, self.layout, self.image_size = base, layout, image_size
+                 layout: MarkerLayout = DEFAULT_LAYOUT, image_size: tuple[int, int] = IMAGE_SIZE,
+                 objects: Mapping[str, SimObject] | None = None, density: float = DEFAULT_DENSITY) -> None:
+        if not (math.isfinite(density) and 0.0 < density <= MAX_DENSITY):
+            raise SimSceneError(f"--density {density}: expected a density in (0, {MAX_DENSITY:g}] kg/m^3")
+        self.obj = sim_object(object_name, objects)
+        self.base, self.layout, self.image_size, self.density = base, layout, image_size, density
+        self.mesh: MeshBody | None = None
         self._tmp = tempfile.TemporaryDirectory(prefix="clon-sim-scene-")
         self.model = self._build()
         self.joint = self.geom = "block" if self.obj.mesh is None else self.obj.name  # free joint, geom, body
         self.body_id = self.model.body(self.joint).id
+        if self.mesh is not None:
+            self._mass_from_volume()
+        self.mass_kg = float(self.model.body_mass[self.body_id])
         self._renderer = None
+
+    def collision_geoms(self) -> list[int]:
+        """The ids of the geoms that touch things on the object's body (the convex pieces, or the block)."""
+        m = self.model
+        return [g for g in range(m.ngeom) if m.geom_bodyid[g] == self.body_id and (m.geom_contype[g] or m.geom_conaffinity[g])]
+
+    def _mass_from_volume(self) -> None:
+        """Scale the pieces' mass (density x their hulls' volume, from MuJoCo) to density x the mesh's own volume
+        where the mesh is closed; the inertia scales with it (same shape)."""
+        mujoco = import_mujoco()
+        if self.mesh.volume_m3 is not None:
+            k = self.density * self.mesh.volume_m3 / float(self.model.body_mass[self.body_id])
+            self.model.body_mass[self.body_id] *= k
+            self.model.body_inertia[self.body_id] *= k
+            mujoco.mj_setConst(self.model, mujoco.MjData(self.model))
 
     # ---- building --------------------------------------------------------------------------------
     def _build(self):
@@ -182,17 +222,23 @@ class MujocoTableScene:
         cam.alt.xyaxes = tx + ty
 
     def _add_mesh_object(self, spec) -> None:
+        """The object's mesh as the rendered geom (no contacts, no mass) and its convex pieces as invisible
+        collision geoms (group 3, hidden from the camera) carrying the mass (``object_mesh``)."""
         mujoco = import_mujoco()
 
         block = spec.body("block")
         spec.delete(block)  # this scene holds one object: the mesh replaces pick_scene.xml's block
         o = self.obj
-        spec.add_mesh(name=o.name, file=_pybullet_mesh(o.mesh), scale=[o.scale] * 3)
+        self.mesh = m = load_mesh_body(o.name, mesh_path(o.mesh), o.scale, o.up, o.rgba)
+        spec.add_mesh(name=f"object_{o.name}", uservert=m.vertices.ravel().tolist(), userface=m.faces.ravel().tolist())
         body = spec.worldbody.add_body(name=o.name, pos=[0.3, 0.0, 0.05])
         body.add_freejoint(name=o.name)
-        # the OBJ is Y-up: turn its +y to the table's +z
-        body.add_geom(name=o.name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=o.name, rgba=list(o.rgba), mass=o.mass,
-                      quat=[math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
+        body.add_geom(name=o.name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"object_{o.name}", rgba=list(m.rgba),
+                      contype=0, conaffinity=0, density=0.0, group=0)
+        for i, part in enumerate(m.parts):
+            spec.add_mesh(name=f"object_{o.name}_piece{i}", uservert=part.ravel().tolist())
+            body.add_geom(name=f"{o.name}_piece{i}", type=mujoco.mjtGeom.mjGEOM_MESH,
+                          meshname=f"object_{o.name}_piece{i}", rgba=[*m.rgba[:3], 0.0], density=self.density, group=3)
         for light in spec.lights:  # pick_scene.xml's spot light follows the block: let it follow this object
             if light.targetbody == "block":
                 light.targetbody = o.name
@@ -210,6 +256,13 @@ class MujocoTableScene:
         if self._renderer is None:
             self._renderer = open_renderer(self.model, self.image_size[1], self.image_size[0])
         return render_rgb_depth_mask(self._renderer, data, CAMERA_NAME, self.model.geom(self.geom).id)
+
+    def render_rgb(self, data) -> np.ndarray:
+        """The overhead camera's RGB only (the recorder's frames)."""
+        if self._renderer is None:
+            self._renderer = open_renderer(self.model, self.image_size[1], self.image_size[0])
+        self._renderer.update_scene(data, camera=CAMERA_NAME)
+        return self._renderer.render().copy()
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -11,11 +11,13 @@ and how far from the place point it came to rest.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from clon.display import printable
 from clon.errors import ClonError
 from clon.robot.feetech.errors import BusError, MotorOverloadError
 from clon.robot.grasp import DepthError, GraspMaskError
@@ -36,7 +38,8 @@ from clon.robot.pick import (
     plan_pick,
     validate_config,
 )
-from clon.robot.sim.mujoco_scene import REST_POSE_DEG, MujocoTableScene
+from clon.robot.sim.mujoco_scene import REST_POSE_DEG, MujocoTableScene, SimObject
+from clon.robot.sim.object_mesh import DEFAULT_DENSITY
 from clon.robot.sim.physics import PhysicsSimBus
 from clon.robot.table_calibration import TableCalibration, calibrate_table
 
@@ -106,11 +109,14 @@ def run_sim_pick(object_name: str, target_xy, place_xy, cal: Calibration, cfg: P
                  min_score: float = 0.0, log: Callable[[str], None] = lambda s: None,
                  on_step: Callable[[int, str], None] | None = None, frame_out: dict | None = None,
                  grasp_yaw_deg: float | None = None, roll_deg: float | None = None, grasp_height: float | None = None,
-                 link_loss: float = 0.0, dry_run: bool = False) -> SimPickResult:
+                 link_loss: float = 0.0, dry_run: bool = False, objects: Mapping[str, SimObject] | None = None,
+                 density: float = DEFAULT_DENSITY, record: "PickRecorder | None" = None) -> SimPickResult:
     """Stand ``object_name`` at ``target_xy`` (table m) turned by ``yaw_table_deg``, and pick it to ``place_xy``.
     ``grasp_yaw_deg`` / ``roll_deg`` / ``grasp_height`` override the mask's and the depth's choice (the pick's
-    --grasp-yaw / --yaw / --grasp-height); ``link_loss`` drops status packets; ``dry_run`` only plans."""
-    scene = MujocoTableScene(object_name)
+    --grasp-yaw / --yaw / --grasp-height); ``link_loss`` drops status packets; ``dry_run`` only plans.
+    ``objects``: meshes beyond the built-in ones (``objects_from_set``), of ``density`` kg/m^3; ``record``
+    gets the overhead camera's view after the settle and every few goals."""
+    scene = MujocoTableScene(object_name, objects=objects, density=density)
     oracle = None
     if detect is None:
         oracle = RenderedMaskOracle(object_name)
@@ -121,6 +127,8 @@ def run_sim_pick(object_name: str, target_xy, place_xy, cal: Calibration, cfg: P
     bus = track = None
     try:
         z0, rgb, depth, mask = _settled_frame(scene, sim, target_xy, yaw_table_deg)
+        if record is not None:
+            record.start(scene, rgb)
         if frame_out is not None:
             frame_out.update(rgb=rgb, depth=depth, mask=mask)
         if oracle is not None:
@@ -140,19 +148,79 @@ def run_sim_pick(object_name: str, target_xy, place_xy, cal: Calibration, cfg: P
                 res.dry_run = True
                 return res
             track = _Tracker(sim, z0)
-            _execute(sim, bus, cal, cfg, steps, goals, track, on_step, log)
+            _execute(sim, bus, cal, cfg, steps, goals, track, _recording(on_step, record, sim), log)
         except ClonError as exc:
             res.cause, res.detail = _classify(exc), str(exc)
         if track is not None:
             res.lift_m = track.lift()
         sim.step_for(SETTLE_S)
+        if record is not None:
+            record.frame(sim, hold=record.fps // 2)
         _judge(res, scene, sim, track)
         return res
     finally:
         if bus is not None:
             bus.disconnect()
         sim.stop()
+        if record is not None:
+            record.close()
         scene.close()
+
+
+class PickRecorder:
+    """The overhead camera's view of a pick as an MP4 (OpenCV ``VideoWriter``, fourcc ``mp4v``): the settled
+    frame, then one frame every ``every`` goals, then the final rest."""
+
+    def __init__(self, path: str | Path, every: int = 2, fps: int = 15) -> None:
+        if Path(path).suffix.lower() != ".mp4":
+            raise ClonError(f"--record {printable(str(path))}: expected a .mp4 file name")
+        if not Path(path).resolve().parent.is_dir():
+            raise ClonError(f"--record {printable(str(path))}: folder {printable(str(Path(path).resolve().parent))} "
+                            "does not exist")
+        if not 1 <= every <= 1000:
+            raise ClonError(f"--record-every {every}: expected 1..1000 goals")
+        self.path, self.every, self.fps = Path(path), every, fps
+        self.frames = 0
+        self._writer = self._scene = None
+
+    def start(self, scene: MujocoTableScene, rgb: np.ndarray) -> None:
+        import cv2
+
+        h, w = rgb.shape[:2]
+        self._scene = scene
+        self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), float(self.fps), (w, h))
+        if not self._writer.isOpened():
+            raise ClonError(f"--record {printable(str(self.path))}: OpenCV could not open an mp4v writer there")
+        self._write(rgb, self.fps // 2)
+
+    def frame(self, sim, hold: int = 1) -> None:
+        if self._writer is not None:
+            self._write(self._scene.render_rgb(sim.data), hold)
+
+    def _write(self, rgb: np.ndarray, n: int) -> None:
+        bgr = np.ascontiguousarray(rgb[..., ::-1])
+        for _ in range(max(1, n)):
+            self._writer.write(bgr)
+            self.frames += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+
+
+def _recording(on_step, record: PickRecorder | None, sim):
+    """``on_step`` that also hands every ``record.every``-th goal's view to the recorder."""
+    if record is None:
+        return on_step
+
+    def step(i: int, phase: str) -> None:
+        if i % record.every == 0:
+            record.frame(sim)
+        if on_step is not None:
+            on_step(i, phase)
+
+    return step
 
 
 def _settled_frame(scene: MujocoTableScene, sim: PhysicsSimBus, target_xy, yaw_table_deg: float):
@@ -268,5 +336,5 @@ def fast_config(**kw) -> PickConfig:
     return PickConfig(**base)
 
 
-__all__ = ["RenderedMaskOracle", "SimPickResult", "FAILURE_CAUSES", "run_sim_pick", "summary_line", "fast_config",
+__all__ = ["RenderedMaskOracle", "PickRecorder", "SimPickResult", "FAILURE_CAUSES", "run_sim_pick", "summary_line", "fast_config",
            "MIN_LIFT_M", "MAX_PLACE_ERROR_M"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import zipfile
 
 import numpy as np
@@ -777,3 +778,29 @@ def test_sigkilled_extraction_leaves_a_part_file_that_the_next_process_removes(b
     from pathlib import Path
 
     assert Path(out.stdout.strip()).read_bytes() == graph.read_bytes()
+
+
+def test_graph_identity_round_trips_and_a_bundle_without_one_still_reads(bundle_file, tmp_path):
+    """Each graph carries what it was exported from, for ``clon export --reuse``; an earlier bundle without
+    that field reads as before (identity None: never reused)."""
+    path = bundle_file[0]
+    assert read_bundle(path, cache_dir=tmp_path / "c").manifest.graphs["dinov3"].identity is None
+    identity = {"model": {"weights": "random-tiny", "seed": 3}, "exporter": {"clon": "0.1.0", "torch": None},
+                "precision": "fp32", "attn_chunk": 1024}
+    tagged = rewrite(path, tmp_path / "i.clon", lambda m: m["graphs"]["dinov3"].update(identity=identity))
+    assert read_bundle(tagged, cache_dir=tmp_path / "c").manifest.graphs["dinov3"].identity == identity
+    spec = graph_spec("dinov3", "models/g.onnx", identity=identity)
+    assert contract_manifest({"dinov3": spec}).to_json()["graphs"]["dinov3"]["identity"] == identity
+
+
+@pytest.mark.parametrize("identity, field", [
+    ("random-tiny", "graphs.dinov3.identity'"),
+    ({"model": {"weights": {"deeper": 1}}}, "graphs.dinov3.identity.model'"),
+    ({"model": ["a", "b"]}, "graphs.dinov3.identity.model'"),
+    ({f"k{i}": i for i in range(65)}, "graphs.dinov3.identity'"),
+    ({"exporter": "x" * 1001}, "graphs.dinov3.identity.exporter'"),
+])
+def test_malformed_graph_identity_is_refused_by_name(bundle_file, tmp_path, identity, field):
+    bad = rewrite(bundle_file[0], tmp_path / "bad_identity.clon", lambda m: m["graphs"]["dinov3"].update(identity=identity))
+    with pytest.raises(BundleError, match=f"manifest field '{re.escape(field)}"):
+        read_bundle(bad, cache_dir=tmp_path / "c")

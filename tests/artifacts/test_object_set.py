@@ -225,3 +225,34 @@ def test_templates_json_sizes_are_bounded_before_any_buffer(tmp_path, edit):
     (obj_dir / osf.TEMPLATES_JSON).write_text(json.dumps(meta))
     with pytest.raises(osf.ObjectSetError, match="templates.json: unreadable or malformed"):
         osf.read_templates(obj_dir)
+
+
+def test_find_object_by_name_or_id_and_set_statistics(tmp_path):
+    """What `clon objects remove` and `clon onboard --replace` resolve, and the one set-statistics function."""
+    records = [{"obj_id": 1, "name": "mug"}, {"obj_id": 4, "name": "duck"}, {"obj_id": 5, "name": "duck"}]
+    assert osf.find_object(tmp_path, records, "mug")["obj_id"] == 1
+    assert osf.find_object(tmp_path, records, "4")["obj_id"] == 4
+    with pytest.raises(osf.ObjectSetError, match=r"2 objects are named 'duck' \(4 'duck', 5 'duck'\); give the id"):
+        osf.find_object(tmp_path, records, "duck")
+    with pytest.raises(osf.ObjectSetError, match="no object 'cup' in the set; it holds 1 'mug', 4 'duck', 5 'duck'"):
+        osf.find_object(tmp_path, records, "cup")
+
+    def obj(size, e):
+        info = osf.ObjectInfo(1, "x", 1.0, np.zeros(3), np.asarray(size, float))
+        return osf.OnboardedObject(info=info, templates=None, memory=None, model_points_mm=None, e_app=e)
+
+    assert osf.set_statistics([obj((1, 1, 1), 0.2)]) == (0.2, 1.0)  # one object: g_dis defined as 1
+    e, g = osf.set_statistics([obj((2, 1, 1), 0.2), obj((1, 1, 1), 0.4)])
+    assert e == pytest.approx(0.3) and g == pytest.approx(0.5)  # centre-aligned boxes: IoU 1/2
+
+
+def test_remove_object_outside_the_cli(tmp_path, meshes):
+    out = tmp_path / "set"
+    ob.onboard(meshes, _config(out))
+    gone, mem = osf.remove_object(out, "red")
+    assert gone["obj_id"] == 1 and [o.info.obj_id for o in mem.objects] == [2]
+    assert osf.read_manifest(out)["g_dis"] == 1.0 and not (out / "obj_000001").exists()
+    assert list(osf.read_models_info(out)) == ["2"] and not (out / "models" / "obj_000001.ply").exists()
+    assert osf.load_object_set(out).objects[0].info.name == "blue"
+    with pytest.raises(osf.ObjectSetError, match="only object"):
+        osf.remove_object(out, 2)

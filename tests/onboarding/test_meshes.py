@@ -151,3 +151,23 @@ def test_urdf_scale_and_sample_set(tmp_path):
     with pytest.raises(ClonError, match="unknown sample objects"):
         write_pybullet_sample(tmp_path / "x", names=["unicorn"])
     assert len(PYBULLET_OBJECTS) == 5
+
+
+def test_models_info_entry_of_a_bop_input_in_other_units_is_rescaled_to_mm():
+    """A BOP folder given with --units cm: lengths (diameter, box, symmetry translations and offsets) in mm."""
+    from pathlib import Path
+
+    from clon.onboarding.meshes import ObjectModel, models_info_entry
+
+    mesh = trimesh.creation.box(extents=(40, 30, 20))  # already in mm, as the loader leaves it
+    info = O.info_from_mesh(3, "brick", mesh)
+    flip = [-1.0, 0, 0, 0.5, 0, -1.0, 0, 0.25, 0, 0, 1.0, 0, 0, 0, 0, 1.0]
+    entry = {"diameter": 5.4, "symmetries_discrete": [flip],
+             "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0.1, 0, 0]}], "name": "brick"}
+    as_mm = models_info_entry(ObjectModel(info, mesh, Path("obj_000003.ply"), "mm", entry))
+    assert as_mm == entry  # mm input: carried over unchanged
+    e = models_info_entry(ObjectModel(info, mesh, Path("obj_000003.ply"), "cm", entry))
+    assert e["diameter"] == pytest.approx(info.diameter_mm) and e["size_x"] == pytest.approx(40)
+    assert np.asarray(e["symmetries_discrete"][0]).reshape(4, 4)[:3, 3] == pytest.approx([5.0, 2.5, 0.0])
+    assert np.asarray(e["symmetries_discrete"][0]).reshape(4, 4)[:3, :3] == pytest.approx(np.diag([-1, -1, 1]))
+    assert e["symmetries_continuous"] == [{"axis": [0, 0, 1], "offset": [1.0, 0.0, 0.0]}] and e["name"] == "brick"

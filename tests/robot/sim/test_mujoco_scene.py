@@ -46,3 +46,68 @@ def test_the_rendered_board_calibrates_the_table_and_locates_the_block():
 def test_an_unknown_object_is_refused_with_the_ones_the_scene_has():
     with pytest.raises(SimSceneError, match="block"):
         MujocoTableScene("teapot")
+
+
+def _world_bounds(scene, data, geoms):
+    """World-frame box (min, max) of the mesh vertices of ``geoms`` (MuJoCo keeps each mesh in its own frame)."""
+    m = scene.model
+    pts = []
+    for g in geoms:
+        mesh = m.geom_dataid[g]
+        adr, n = m.mesh_vertadr[mesh], m.mesh_vertnum[mesh]
+        pts.append(m.mesh_vert[adr : adr + n] @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])
+    pts = np.vstack(pts)
+    return pts.min(0), pts.max(0)
+
+
+def _posed(scene, table_xy, yaw):
+    import mujoco
+
+    data = mujoco.MjData(scene.model)
+    xyz, quat = scene.object_pose_for(table_xy, yaw)
+    adr = scene.model.joint(scene.joint).qposadr[0]
+    data.qpos[adr : adr + 3], data.qpos[adr + 3 : adr + 7] = xyz, quat
+    mujoco.mj_forward(scene.model, data)
+    return data
+
+
+def test_the_duck_the_camera_sees_is_the_body_the_jaws_touch():
+    pytest.importorskip("pybullet_data", reason="the duck mesh ships in the pybullet wheel")
+    scene = MujocoTableScene("duck")
+    try:
+        data = _posed(scene, (0.22, 0.17), 30.0)
+        visual = _world_bounds(scene, data, [scene.model.geom(scene.geom).id])
+        collision = _world_bounds(scene, data, scene.collision_geoms())
+        assert scene.model.geom(scene.geom).contype == 0 and len(scene.collision_geoms()) >= 1
+        assert np.allclose(visual[0], collision[0], atol=0.003) and np.allclose(visual[1], collision[1], atol=0.003)
+        rgb, depth, mask = scene.render(data)
+        table = calibrate_table(np.ascontiguousarray(rgb[..., ::-1]), scene.layout)
+        _, top = grasp_height_from_depth(depth, mask, scene.intrinsics(), table.homography)
+    finally:
+        scene.close()
+    height = visual[1][2] - visual[0][2]
+    assert abs(height - 0.062) < 0.002  # the whole duck is drawn: 6.2 cm tall, not half of it
+    # and the rendered depth sees that height (grasp_height_from_depth takes a robust upper percentile of the
+    # mask's heights, a few mm under the crown of a rounded head; half a duck would read about 3 cm)
+    assert abs(top - height) < 0.007
+    assert abs(collision[1][2] - collision[0][2] - height) < 0.003
+
+
+def test_a_set_object_gets_convex_pieces_and_its_mass_from_volume_and_density(object_set):
+    pytest.importorskip("pybullet", reason="V-HACD ships in the pybullet wheel")
+    from clon.robot.sim.mujoco_scene import objects_from_set
+
+    objects = objects_from_set(object_set)
+    scene = MujocoTableScene("ell", objects=objects, density=800.0)
+    try:
+        data = _posed(scene, (0.2, 0.2), 0.0)
+        visual = _world_bounds(scene, data, [scene.model.geom(scene.geom).id])
+        collision = _world_bounds(scene, data, scene.collision_geoms())
+        assert len(scene.collision_geoms()) >= 2
+        assert np.allclose(visual[0], collision[0], atol=0.003) and np.allclose(visual[1], collision[1], atol=0.003)
+        volume = (2 * 70 * 22 - 22 * 22) * 30 * 1e-9  # m^3 of the closed L prism
+        assert scene.mass_kg == pytest.approx(800.0 * volume, rel=1e-6)
+    finally:
+        scene.close()
+    with pytest.raises(SimSceneError, match="block, box, brick, duck, ell"):
+        MujocoTableScene("teapot", objects=objects)

@@ -33,4 +33,29 @@ def test_the_runtime_names_the_duck_in_the_rendered_frame(tmp_path):
         scene.close()
     table = calibrate_table(np.ascontiguousarray(rgb[..., ::-1]), scene.layout)
     xy, rec = locate_target(rgb, detect, "duck", table)
-    assert np.hypot(*(xy - (0.22, 0.17))) < 0.01  # the runtime's "duck" is the rendered duck's region
+    # the runtime's "duck" is the rendered duck's region (the table patch is 10 cm away); its box centre seen
+    # through the table plane's homography moves outward with the 6.2 cm tall duck's parallax, under 2 cm here
+    assert np.hypot(*(xy - (0.22, 0.17))) < 0.02
+
+
+def test_a_bundle_without_the_object_is_refused_by_name_before_anything_moves(tmp_path, capsys):
+    from clon.cli import main
+    from clon.robot.sim.runtime import toy_sim_bundle
+
+    bundle = str(toy_sim_bundle(tmp_path / "toy.clon", ("duck", "block"), work_dir=tmp_path, n_views=2))
+    assert main(["robot", "pick", "--sim", "--bundle", bundle, "--object", "box", "--place", "0.3", "0.1"]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and f"bundle {bundle} has no object 'box'; it has: duck, block" in cap.err
+    # --kept-per-prompt reaches the detector: a bundle without SAM 3 has no threshold to calibrate
+    assert main(["robot", "pick", "--sim", "--bundle", bundle, "--object", "duck", "--place", "0.3", "0.1",
+                 "--kept-per-prompt", "10"]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "--kept-per-prompt" in cap.err and "no SAM 3 graphs" in cap.err
+
+
+def test_kept_per_prompt_takes_the_detect_commands_range(capsys):
+    from clon.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["robot", "pick", "--sim", "--object", "duck", "--place", "0.3", "0.1", "--kept-per-prompt", "0"])
+    assert exc.value.code == 2 and "--kept-per-prompt" in capsys.readouterr().err
