@@ -52,7 +52,11 @@ def register(sub) -> None:
                         "attention form is taken as it is (with its recorded parity), the others are exported anew; "
                         "phrase embeddings, template descriptors and cue weights are recomputed for this object set")
     p.set_defaults(func=_export)
+    _register_bundle(sub)
 
+
+def _register_bundle(sub) -> None:
+    """`clon bundle inspect | check-engine | add | remove | replace` (torch-free)."""
     b = sub.add_parser("bundle", help="inspect, check or edit a bundle file", description="Work with bundle files (torch-free).")
     bsub = b.add_subparsers(dest="bundle_command", metavar="ACTION", required=True)
     i = bsub.add_parser("inspect", help="print the manifest summary of a bundle")

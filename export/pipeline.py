@@ -91,20 +91,7 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
     with tempfile.TemporaryDirectory(prefix="clon-export-", dir=opts.workdir) as tmp:
         graph_dir = Path(opts.workdir) / "graphs" if opts.workdir else Path(tmp)
         if reuse:
-            from clon.export.bundle_edit import bundle_graphs, preprocessing_of
-
-            kept = bundle_graphs(earlier, [g for group in reuse for g in GROUP_GRAPHS[group]])
-            graphs.update(kept.paths)
-            external.update(kept.external_data)
-            tokenizer = kept.tokenizer
-            parity.update({g: v for g, v in earlier.manifest.parity.items() if g in kept.paths})
-            prep = preprocessing_of(earlier)
-            if DESCRIPTOR_GROUP in reuse:
-                model_info["descriptor"] = earlier.manifest.models.get("descriptor") or earlier.manifest.models.get("dinov3", {})
-                preprocessing["dinov3"] = prep["dinov3"]
-            if SAM3_GROUP in reuse:
-                model_info["sam3"] = earlier.manifest.models.get("sam3", {})
-                preprocessing["sam3"] = prep["sam3"]
+            tokenizer = _take_reused(earlier, reuse, graphs, external, parity, model_info, preprocessing)
         if DESCRIPTOR_GROUP not in reuse:
             described = _export_descriptor(opts, graph_dir, parity)
             graphs.update(described.graphs)
@@ -138,6 +125,26 @@ def export_bundle(object_set_dir: str | Path, out_path: str | Path, opts: Export
     if opts.random:
         _step(RANDOM_WARNING)
     return path
+
+
+def _take_reused(earlier, reuse, graphs: dict, external: dict, parity: dict, model_info: dict, preprocessing: dict):
+    """The reused groups' graphs, parity, model info and preprocessing from the earlier bundle (filled into
+    the dicts given); their tokenizer, when the SAM 3 group is among them."""
+    from clon.export.bundle_edit import bundle_graphs, preprocessing_of
+    from clon.export.graph_identity import DESCRIPTOR_GROUP, GROUP_GRAPHS, SAM3_GROUP
+
+    kept = bundle_graphs(earlier, [g for group in reuse for g in GROUP_GRAPHS[group]])
+    graphs.update(kept.paths)
+    external.update(kept.external_data)
+    parity.update({g: v for g, v in earlier.manifest.parity.items() if g in kept.paths})
+    prep = preprocessing_of(earlier)
+    if DESCRIPTOR_GROUP in reuse:
+        model_info["descriptor"] = earlier.manifest.models.get("descriptor") or earlier.manifest.models.get("dinov3", {})
+        preprocessing["dinov3"] = prep["dinov3"]
+    if SAM3_GROUP in reuse:
+        model_info["sam3"] = earlier.manifest.models.get("sam3", {})
+        preprocessing["sam3"] = prep["sam3"]
+    return kept.tokenizer
 
 
 @dataclass

@@ -172,8 +172,6 @@ def _summary(obj: OnboardedObject) -> OnboardedObject:
 
 def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
     """Onboard an object set (BOP models folder or mesh files) into ``config.out``."""
-    import warnings
-
     out = Path(config.out)
     if config.add and config.replace is not None:
         raise OnboardingError("give either --add or --replace NAME, not both")
@@ -204,6 +202,16 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
 
     report = OnboardReport(out=out, memory=None, reused=[int(r["obj_id"]) for r in kept])  # kept as they are
     summaries: list[OnboardedObject] = [osf.read_object_summary(out, int(r["obj_id"])) for r in kept]
+    _render_or_reuse(models, todo, prints, backend, config, out, report, summaries)
+    report.memory = _write_set(out, models, kept, summaries, manifest, backend, config, inputs, report)
+    return report
+
+
+def _render_or_reuse(models, todo, prints, backend, config: OnboardConfig, out: Path, report: OnboardReport,
+                     summaries: list[OnboardedObject]) -> None:
+    """Render the objects in ``todo`` (one renderer for all), read the others back; appends to ``summaries``."""
+    import warnings
+
     renderer = None
     try:
         bar = tqdm(list(enumerate(models)), desc="onboarding", unit="obj", disable=not config.progress)
@@ -238,6 +246,10 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
         if renderer is not None:
             renderer.close()
 
+
+def _write_set(out: Path, models, kept, summaries: list[OnboardedObject], manifest, backend,
+               config: OnboardConfig, inputs: list, report: OnboardReport) -> ObjectSetMemory:
+    """The set-level files once every object is on disk: models/ folder, stray objects removed, manifest."""
     summaries.sort(key=lambda o: o.info.obj_id)
     keep_ids = {o.info.obj_id for o in summaries}
     old_info = osf.read_models_info(out)
@@ -264,5 +276,4 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
         "viewpoints": "icosphere level 1 (42), cameras look at the 3D box centre",
         "note": "s_dis and the cue weights are computed by `clon export` (DINOv3 class tokens)",
     }})
-    report.memory = memory
-    return report
+    return memory
