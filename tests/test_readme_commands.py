@@ -58,7 +58,7 @@ RUN = {
     "clon bundle add four.clon --objects objects/ --name teddy --out five.clon": "run",
     "clon detect --bundle five.clon data/test/000001/rgb/000000.png --out dets_five.json --kept-per-prompt 10": "run",
     "clon robot pick --sim --objects objects/ --object lego --place 0.30 0.10 --dry-run": "run",
-    # runs until Ctrl-C (tests/test_robot_bus.py drives the simulated bus)
+    # runs until Ctrl-C (tests/robot/feetech/test_bus.py drives the simulated bus)
     "clon robot sim-bus": "help",
 }
 NOT_RUN = {
@@ -70,7 +70,7 @@ NOT_RUN = {
     "clon export objects/ --sam3 facebook/sam3 --dinov3 facebook/dinov3-vitl16-pretrain-lvd1689m --out objects.clon":
         "needs hub access to the SAM 3 / DINOv3 checkpoints (the --random-tiny line runs instead)",
     "python -m clon.benchmarks.sim_pick --scenes 20 --seed 0 --object duck --out benchmarks/results/sim_pick/":
-        "20 MuJoCo picks take about 7 minutes; tests/robot/test_sim_pick_bench.py runs the same benchmark on 2 scenes",
+        "20 MuJoCo picks take about 7 minutes; tests/benchmarks/test_sim_pick_bench.py runs the same benchmark on 2 scenes",
     "clon robot scan --port /dev/pts/N": "needs the serial port that a running `clon robot sim-bus` prints",
     "clon robot table-calibrate --image frame.png --out table.json --check check.png --base-xyz 0.05 0.20 0 "
     "--base-yaw -90 --base-out base.json": "needs a camera frame of the table with the ArUco markers (frame.png)",
