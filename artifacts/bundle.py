@@ -43,7 +43,7 @@ from clon.artifacts.manifest import (
 )
 from clon.display import printable
 from clon.errors import funnel_errors
-from clon.fileio import PROCESS_START, atomic_output, process_start_time
+from clon.fileio import PROCESS_START, atomic_output, file_sha256, process_start_time
 
 __all__ = ["Bundle", "BundleError", "read_bundle", "write_bundle", "default_cache_dir", "clear_cache", "summary"]
 
@@ -56,12 +56,6 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("CLON_CACHE", Path.home() / ".cache" / "clon")) / "bundles"
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_CHUNK), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, Path], arrays: dict[str, np.ndarray]) -> Path:
@@ -362,7 +356,7 @@ class Bundle:
         if st is not None and stat.S_ISLNK(st.st_mode):
             dest.unlink(missing_ok=True)  # never follow a link planted in the cache
         elif st is not None and stat.S_ISREG(st.st_mode):
-            if st.st_size == meta.size and _sha256_file(dest) == meta.sha256:
+            if st.st_size == meta.size and file_sha256(dest) == meta.sha256:
                 self._verified[dest] = meta.sha256
                 return dest
             print(f"clon: warning: cached {dest} does not match its sha256 in {self.path}; extracting it again",

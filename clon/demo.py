@@ -25,6 +25,7 @@ from pathlib import Path
 
 from clon import cli_args
 from clon.errors import ClonError
+from clon.fileio import check_output_dir, file_sha256, loads_json_strict, remove_stale_temps, write_json_atomic
 
 BANNER = (
     "RANDOM WEIGHTS: no model weights can be downloaded here, so this demo exports tiny random-weight "
@@ -88,8 +89,6 @@ def _remove(path: Path) -> None:
 
 def read_record(out: Path) -> dict:
     """The marker's record of the bundles an earlier run made (empty for an older or unreadable marker)."""
-    from clon.fileio import loads_json_strict
-
     try:
         rec = loads_json_strict((out / MARKER).read_text())
     except (OSError, ValueError):
@@ -99,8 +98,6 @@ def read_record(out: Path) -> dict:
 
 
 def write_record(out: Path, record: dict) -> None:
-    from clon.fileio import write_json_atomic
-
     write_json_atomic(out / MARKER, {"note": MARKER_NOTE, **record})
 
 
@@ -111,8 +108,6 @@ def prepare_out(out: Path) -> list[str]:
     is only cleared when the demo wrote it (:func:`owned_by_demo`), never a folder of the user's that happens
     to hold a ``scenes/`` or ``eval/``. The bundles stay for their stage to reuse or replace
     (:func:`reusable_bundle`)."""
-    from clon.fileio import check_output_dir, remove_stale_temps
-
     out = check_output_dir(out, "--out")
     found = [name for name in RUN_OUTPUTS if (out / name).exists() or (out / name).is_symlink()]
     if found and not owned_by_demo(out):
@@ -128,19 +123,11 @@ def prepare_out(out: Path) -> list[str]:
     return removed
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def object_set_manifest_digest(path: Path) -> str:
     """sha256 of an object set's manifest without its ``onboarding.created`` time, which every ``clon onboard``
     run rewrites, also one that reuses every object (artifacts/object_set.py)."""
-    from clon.fileio import loads_json_strict
-
     try:
         m = loads_json_strict(path.read_bytes())
     except ValueError:

@@ -14,6 +14,7 @@ spends minutes computing what it would write there.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
@@ -225,3 +226,15 @@ def loads_json_strict(text: str | bytes) -> Any:
     """``json.loads`` that refuses a key given twice in one object (a ``ValueError``, like a syntax error),
     so a hand-edited calibration or manifest never means something other than what it shows."""
     return json.loads(text, object_pairs_hook=_refuse_duplicate_keys)
+
+
+def hash_file(h, path: str | os.PathLike, chunk: int = 1 << 22):
+    """Feed a file's bytes to the hash object ``h`` in chunks (a bundle member can be gigabytes)."""
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    return hash_file(hashlib.sha256(), path).hexdigest()

@@ -15,6 +15,7 @@ import importlib.metadata
 from pathlib import Path
 
 from clon import __version__
+from clon.fileio import hash_file
 
 SAM3_GROUP = "sam3"  # the four SAM 3 graphs and the tokenizer, exported together from one model
 DESCRIPTOR_GROUP = "descriptor"  # the ``dinov3`` slot
@@ -23,16 +24,13 @@ GROUP_GRAPHS = {SAM3_GROUP: ("sam3_vision", "sam3_text", "sam3_decoder", "sam3_m
 EXPORTER_MODULES = ("models.py", "attention.py", "sam3_onnx.py", "dinov3_onnx.py", "descriptor_backbones.py",
                     "graphs.py", "quantize.py")
 BUILD_LIBRARIES = ("torch", "transformers", "onnx", "onnxscript", "onnxruntime")
-_CHUNK = 1 << 22
 
 
 def _sha256(paths) -> str:
     h = hashlib.sha256()
     for p in paths:
         h.update(f"{Path(p).name}\0".encode())
-        with open(p, "rb") as f:
-            for chunk in iter(lambda: f.read(_CHUNK), b""):
-                h.update(chunk)
+        hash_file(h, p)
     return h.hexdigest()
 
 

@@ -26,6 +26,7 @@ from clon.artifacts import object_set as osf
 from clon.artifacts.object_set import ObjectSetMemory, OnboardedObject
 from clon.display import printable
 from clon.errors import ClonError
+from clon.fileio import file_sha256
 from clon.onboarding import linguistic_memory as lm
 from clon.onboarding import vlm
 from clon.onboarding.meshes import ObjectModel, load_object_inputs, write_models_folder
@@ -66,18 +67,12 @@ class OnboardReport:
     warnings: list[str] = field(default_factory=list)
 
 
-def _file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def object_fingerprint(model: ObjectModel, config: OnboardConfig, index: int, vlm_extra: str = "") -> str:
     """Hash of everything an onboarded object depends on: mesh bytes, info, units, render + VLM settings."""
     payload = {
-        "mesh_sha256": _file_digest(model.source),
+        "mesh_sha256": file_sha256(model.source),
         "obj_id": model.info.obj_id, "name": model.info.name, "index": index,
         "diameter_mm": round(model.info.diameter_mm, 6),
         "bbox": [round(float(x), 6) for x in np.concatenate([model.info.bbox_min_mm, model.info.bbox_size_mm])],
@@ -121,7 +116,7 @@ def _same_object(record: dict, model: ObjectModel, digest: str) -> bool:
 def plan_ids(models: list[ObjectModel], existing: list[dict], config: OnboardConfig, set_dir: Path) -> list[dict]:
     """Give every input model its obj_id in the set (changes ``model.info.obj_id``); returns the existing
     objects kept as they are. Refuses, naming the set's objects, an onboarding that would silently change them."""
-    digests = [_file_digest(m.source) for m in models]
+    digests = [file_sha256(m.source) for m in models]
     by_id = {int(r["obj_id"]): r for r in existing}
     if config.replace is not None:
         if len(models) != 1:
@@ -188,7 +183,7 @@ def onboard(inputs: list, config: OnboardConfig) -> OnboardReport:
     backend = vlm.parse_vlm_spec(config.vlm)
     vlm_extra = ""
     if isinstance(backend, vlm.JsonMemory):
-        vlm_extra = _file_digest(backend.path)
+        vlm_extra = file_sha256(backend.path)
         for i, m in enumerate(models):  # every object must have phrases: fail before rendering anything
             backend.phrases_for(m.info, i)
     prints = {m.info.obj_id: object_fingerprint(m, config, i, vlm_extra) for i, m in enumerate(models)}
@@ -237,7 +232,7 @@ def _render_or_reuse(models, todo, prints, backend, config: OnboardConfig, out: 
                     tqdm.write(f"warning: {w.message}")
             osf.save_object(out, obj, fingerprint=prints[oid], previews=config.previews,
                             extra={"source": str(model.source), "units": model.units, "render_seconds": round(seconds, 3),
-                                   "mesh_sha256": _file_digest(model.source)})
+                                   "mesh_sha256": file_sha256(model.source)})
             report.rendered.append(oid)
             report.render_seconds[oid] = seconds
             summaries.append(_summary(obj))

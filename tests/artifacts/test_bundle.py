@@ -384,6 +384,21 @@ json_values = st.recursive(
     max_leaves=20)
 
 
+def _replace_at(tree, path, value) -> bool:
+    """Set ``tree[path[0]]...[path[-1]] = value`` in place; False when the path does not exist in ``tree``."""
+    node = tree
+    for key in path[:-1]:
+        try:
+            node = node[key]
+        except (KeyError, IndexError, TypeError):
+            return False
+    try:
+        node[path[-1]] = value
+    except (IndexError, TypeError):
+        return False
+    return True
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(path=st.lists(st.sampled_from(["schema", "graphs", "dinov3", "member", "objects", 0, 1, "obj_id", "prompts",
                                       "text", "cues", "w_sem", "preprocessing", "size", "patch", "members",
@@ -394,15 +409,7 @@ json_values = st.recursive(
 def test_fuzz_manifest_fields_give_only_named_errors(path, value):
     """Any field replaced by any JSON value: parse_manifest accepts it or raises a BundleError."""
     m = json.loads(json.dumps(_VALID_MANIFEST))
-    node = m
-    for key in path[:-1]:
-        try:
-            node = node[key]
-        except (KeyError, IndexError, TypeError):
-            return
-    try:
-        node[path[-1]] = value
-    except (IndexError, TypeError):
+    if not _replace_at(m, path, value):
         return
     try:
         parsed = parse_manifest(m, "fuzz.clon")
@@ -423,15 +430,7 @@ def test_fuzz_arrays_header_gives_only_named_errors(path, value):
     from clon.artifacts.bundle import _parse_array_header, check_array_header
 
     header = json.loads(json.dumps(_VALID_HEADER))
-    node = header
-    for key in path[:-1]:
-        try:
-            node = node[key]
-        except (KeyError, IndexError, TypeError):
-            return
-    try:
-        node[path[-1]] = value
-    except (IndexError, TypeError):
+    if not _replace_at(header, path, value):
         return
     try:
         check_array_header(_parse_array_header(json.dumps(header).encode(), "fuzz.clon"), _VALID_PARSED, "fuzz.clon")
