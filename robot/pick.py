@@ -472,12 +472,15 @@ def execute(
     on_step: Callable[[int, str], None] | None = None,
     step_timeout_s: float | None = None,
     preflight_check: bool = True,
+    clock: Callable[[], float] = time.monotonic,
 ) -> None:
     """Send each goal, wait until reached; on ANY exception (Ctrl-C included) torque goes off first.
 
     Before a goal is sent it must lie in the calibrated range (``CalibrationRangeError`` otherwise: the
     servos' limit registers may be at factory values and would let it through) and within the step cap
     of the previous one. Serial faults arrive as ``PortLostError``; a Ctrl-C as ``MotionInterrupted``.
+    ``clock``: the arm's time in seconds, which the timeouts and the gripper's stall are measured in (a
+    simulator's own time: a simulated arm moves only as fast as the simulation runs, not with the wall clock).
     """
     validate_config(cfg)  # the dataclass is mutable: check again what is about to be sent
     max_step_ticks = int(math.ceil(cfg.max_step_deg * MAX_TICK / 360.0)) + 2
@@ -510,7 +513,7 @@ def execute(
                         "the plan must start at the arm's current pose"
                     )
             bus.sync_write("Goal_Position", goal)
-            _wait_reached(bus, goal, cfg, step_timeout_s, i, n_goals)
+            _wait_reached(bus, goal, cfg, step_timeout_s, i, n_goals, clock)
             last = dict(goal)
             if on_step is not None:
                 on_step(i, labels[i] if labels else "")
@@ -536,16 +539,17 @@ def execute(
         raise
 
 
-def _wait_reached(bus, goal: dict[str, int], cfg: PickConfig, timeout_s: float | None, i: int, n: int) -> None:
+def _wait_reached(bus, goal: dict[str, int], cfg: PickConfig, timeout_s: float | None, i: int, n: int,
+                  clock: Callable[[], float] = time.monotonic) -> None:
     """Poll until every joint is within tolerance; the gripper also counts as done once it stalls
     (it closes on the object and stops short of its goal)."""
-    deadline = time.monotonic() + (timeout_s if timeout_s is not None else 2.0 + 3.0 * 4095 / max(cfg.velocity, 1))
-    last_g, last_move = None, time.monotonic()
+    deadline = clock() + (timeout_s if timeout_s is not None else 2.0 + 3.0 * 4095 / max(cfg.velocity, 1))
+    last_g, last_move = None, clock()
     while True:
         check_load(bus.sync_read("Present_Load", list(goal)), cfg, bus, f"step {i + 1}/{n}")
         pos = bus.sync_read("Present_Position", list(goal))
         err = {k: abs(pos[k] - v) for k, v in goal.items()}
-        now = time.monotonic()
+        now = clock()
         g_done = True
         if "gripper" in goal:
             if last_g is None or abs(pos["gripper"] - last_g) > 2:

@@ -17,6 +17,7 @@ and the report says so.
 
 from __future__ import annotations
 
+import hashlib
 import time
 
 import numpy as np
@@ -48,13 +49,35 @@ def agreement(ref: np.ndarray, got: np.ndarray) -> dict:
     return {"cosine": cos, "err_of_range": float(np.abs(a - b).max() / scale) if a.size else 0.0}
 
 
-def _compare(name: str, ref_session, session, feeds: dict) -> tuple[list[np.ndarray], dict]:
-    ref = ref_session.run(None, feeds)
-    got = session.run(None, feeds)
-    names = [o.name for o in ref_session.get_outputs()]
-    per = {n: agreement(r, g) for n, r, g in zip(names, ref, got)}
+def _compare(name: str, reference, session, feeds: dict) -> tuple[dict, dict]:
+    """The fp32 outputs of graph ``name`` on ``feeds`` (``reference(name, feeds)``: named, in output order)
+    against ``session``'s, output by output."""
+    ref = reference(name, feeds)
+    got = dict(zip(ref, session.run(None, feeds)))
+    per = {n: agreement(ref[n], got[n]) for n in ref}
     ok = all(v["cosine"] >= MIN_COSINE and v["err_of_range"] <= MAX_ERR_OF_RANGE for v in per.values())
-    return ref, {"graph": name, "outputs": per, "outputs_ok": ok, "ok": ok, "got": dict(zip(names, got))}
+    return ref, {"graph": name, "outputs": per, "outputs_ok": ok, "ok": ok, "got": got}
+
+
+class Reference:
+    """The gate's fp32 side on one scene: every graph's outputs and the reference pipeline's detections,
+    computed on first use and shared by every candidate gated on the same scene and threshold, so gating
+    k engines runs the (slowest) fp32 side once, not k times."""
+
+    def __init__(self, bundle, ref_options: SessionOptions):
+        self.bundle, self.options, self.key = bundle, ref_options, ()
+        self.outputs, self.seconds, self.detections = {}, {}, None
+
+    def __call__(self, graph: str, feeds: dict) -> dict:
+        if graph not in self.outputs:
+            s = bundle_session(self.bundle, graph, self.options)
+            names = [o.name for o in s.get_outputs()]
+            self.outputs[graph] = dict(zip(names, s.run(None, feeds)))
+            if graph == "dinov3":  # a warm batch: the fp32 descriptor time
+                t0 = time.perf_counter()
+                s.run(None, feeds)
+                self.seconds[graph] = time.perf_counter() - t0
+        return self.outputs[graph]
 
 
 def kept_agreement(ref_scores: np.ndarray, scores: np.ndarray, threshold: float) -> dict:
@@ -79,39 +102,37 @@ def kept_check(ref_scores: np.ndarray, scores: np.ndarray, threshold: float) -> 
     return {**k, "ok": bool(done) and all(c["ok"] for c in done)}
 
 
-def _sam3_graphs(pair, m, arrays, rgb: np.ndarray, threshold: float, prompts: int) -> tuple[list[dict], str]:
+def _sam3_graphs(reference, session, m, arrays, rgb: np.ndarray, threshold: float, prompts: int) -> tuple[list[dict], str]:
     """The three SAM 3 graphs on the gate scene, each fed the fp32 outputs of the graph before it."""
     out = []
-    ref_s, s = pair("sam3_vision")
+    s = session("sam3_vision")
     provider = s.get_providers()[0]
-    outs, r = _compare("sam3_vision", ref_s, s, {"pixel_values": preprocess(rgb, m.sam3)})
-    feats = dict(zip((o.name for o in ref_s.get_outputs()), outs))
+    feats, r = _compare("sam3_vision", reference, s, {"pixel_values": preprocess(rgb, m.sam3)})
     out.append(r)
-    del ref_s, s
+    del s
     n = min(prompts, len(arrays["prompt_features"]))
     tf, tm = arrays["prompt_features"][:n], arrays["prompt_mask"][:n].astype(np.int64)
-    ref_s, s = pair("sam3_decoder")
-    outs, r = _compare("sam3_decoder", ref_s, s, {"fpn_2": feats["fpn_2"], "pos_2": feats["pos_2"],
-                                                  "text_features": tf, "text_mask": tm})
-    dec = dict(zip((o.name for o in ref_s.get_outputs()), outs))
+    s = session("sam3_decoder")
+    dec, r = _compare("sam3_decoder", reference, s, {"fpn_2": feats["fpn_2"], "pos_2": feats["pos_2"],
+                                                     "text_features": tf, "text_mask": tm})
     ref_scores = query_scores(dec["pred_logits"], dec["presence_logits"])
     r["kept"] = kept_check(ref_scores, query_scores(r["got"]["pred_logits"], r["got"]["presence_logits"]), threshold)
     r["ok"] = r["ok"] and r["kept"]["ok"]
     out.append(r)
-    del ref_s, s
+    del s
     top = np.argsort(-ref_scores, axis=1)[:, :2]
     queries = np.take_along_axis(dec["queries"], top[..., None], axis=1)
-    ref_s, s = pair("sam3_mask")
-    _, r = _compare("sam3_mask", ref_s, s, {"fpn_0": feats["fpn_0"], "fpn_1": feats["fpn_1"], "memory": dec["memory"],
-                                            "text_features": tf, "text_mask": tm, "queries": queries})
+    _, r = _compare("sam3_mask", reference, session("sam3_mask"), {"fpn_0": feats["fpn_0"], "fpn_1": feats["fpn_1"],
+                                                                   "memory": dec["memory"], "text_features": tf,
+                                                                   "text_mask": tm, "queries": queries})
     out.append(r)
     return out, provider
 
 
-def _descriptor_graph(pair, bundle, crops: int) -> tuple[dict, str]:
+def _descriptor_graph(reference, session, bundle, crops: int) -> tuple[dict, str]:
     """The descriptor on crops of ``crops`` templates rendered from the bundle's objects (the CNOS crop the
     runtime makes of a proposal); the class-token cosine of each template must pass too."""
-    ref_s, s = pair("dinov3")
+    s = session("dinov3")
     prep = bundle.manifest.descriptor
     renders = [r for r in template_renders(bundle, crops) if r[3].any()]
     if not renders:
@@ -120,45 +141,52 @@ def _descriptor_graph(pair, bundle, crops: int) -> tuple[dict, str]:
     masks = np.stack([mk for _, _, _, mk in renders])
     boxes = mask_boxes(masks)
     x = np.stack([cnos_crop(rgb, mk, box, prep)[0] for (_, _, rgb, mk), box in zip(renders, boxes)])
-    ref, r = _compare("dinov3", ref_s, s, {ref_s.get_inputs()[0].name: x})
-    ref_cls = dict(zip((o.name for o in ref_s.get_outputs()), ref))["cls_token"]
-    per = [agreement(a, b)["cosine"] for a, b in zip(ref_cls, r["got"]["cls_token"])]
+    feeds = {s.get_inputs()[0].name: x}
+    ref, r = _compare("dinov3", reference, s, feeds)
+    per = [agreement(a, b)["cosine"] for a, b in zip(ref["cls_token"], r["got"]["cls_token"])]
     r["per_template"] = [{"object": int(o), "view": int(v), "cosine": c} for (o, v, _, _), c in zip(renders, per)]
     r["ok"] = r["ok"] and min(per) >= MIN_COSINE
-    for key, sess in (("seconds_fp32", ref_s), ("seconds", s)):  # a warm batch each: the engine's descriptor time
-        t0 = time.perf_counter()
-        sess.run(None, {ref_s.get_inputs()[0].name: x})
-        r[key] = time.perf_counter() - t0
+    t0 = time.perf_counter()  # a warm batch: the engine's descriptor time
+    s.run(None, feeds)
+    r["seconds"], r["seconds_fp32"] = time.perf_counter() - t0, reference.seconds["dinov3"]
     return r, s.get_providers()[0]
 
 
 def check_engine(bundle, options: SessionOptions, threshold: float = SAM3_SCORE_THRESHOLD, prompts: int = 8, crops: int = 8,
-                 seed: int = 0, rgb: np.ndarray | None = None, detections: bool = True) -> dict:
+                 seed: int = 0, rgb: np.ndarray | None = None, detections: bool = True,
+                 reference: Reference | None = None) -> dict:
     """Per-graph agreement of ``options`` with onnxruntime fp32 (same threads) on a scene of the bundle's
-    own objects (``gate_scenes.gate_scene``; ``rgb`` replaces it), then the two engines' final detections."""
+    own objects (``gate_scenes.gate_scene``; ``rgb`` replaces it), then the two engines' final detections.
+    ``reference``: the fp32 side of an earlier check of the same bundle, reused where it was made on the
+    same scene, threshold, prompts, crops and threads (else recomputed)."""
     ref_options = SessionOptions(threads=options.threads)
     m = bundle.manifest
     scene = gate_scene(bundle, seed=seed) if rgb is None else np.asarray(rgb)
+    key = (getattr(bundle, "manifest_sha256", None), hashlib.sha256(scene.tobytes()).hexdigest(), scene.shape, float(threshold), prompts,
+           crops, options.threads)
+    if reference is None or reference.key not in ((), key):  # () : a fresh one, keyed by its first check
+        reference = Reference(bundle, ref_options)
+    reference.key = key
     report: dict = {"engine": options.engine, "compute": options.compute, "threshold": threshold, "graphs": [],
                     "random_weights": bool(getattr(bundle, "random_weights", False)),
                     "inputs": "a given image" if rgb is not None else
                     f"a scene of the bundle's objects rendered from their model points at template poses (seed {seed})"}
 
-    def pair(graph):
-        return bundle_session(bundle, graph, ref_options), bundle_session(bundle, graph, options)
+    def session(graph):
+        return bundle_session(bundle, graph, options)
 
     if "sam3_vision" in m.graphs:
-        graphs, report["provider"] = _sam3_graphs(pair, m, bundle.arrays, scene, threshold, prompts)
+        graphs, report["provider"] = _sam3_graphs(reference, session, m, bundle.arrays, scene, threshold, prompts)
         report["graphs"] += graphs
     if "dinov3" in m.graphs:
-        r, provider = _descriptor_graph(pair, bundle, crops)
+        r, provider = _descriptor_graph(reference, session, bundle, crops)
         report.setdefault("provider", provider)
         report["graphs"].append(r)
     for r in report["graphs"]:
         r.pop("got", None)
     report["ok"] = all(r["ok"] for r in report["graphs"])
     if detections and m.has_sam3:
-        report["detections"] = detection_check(bundle, options, ref_options, scene, threshold)
+        report["detections"] = detection_check(bundle, options, reference, scene, threshold)
         report["ok"] = report["ok"] and report["detections"]["ok"]
     timed = report.get("detections") or next((r for r in report["graphs"] if "seconds" in r), {})
     report["seconds"], report["seconds_fp32"] = timed.get("seconds"), timed.get("seconds_fp32")
@@ -193,16 +221,22 @@ def _timed(det, rgb) -> tuple[object, float]:
     return first, time.perf_counter() - t0
 
 
-def detection_check(bundle, options: SessionOptions, ref_options: SessionOptions, rgb: np.ndarray, threshold: float) -> dict:
+def _reference_detections(reference: Reference, rgb: np.ndarray, threshold: float) -> tuple:
+    """(SAM 3 threshold, calibrated?, fp32 detections, fp32 warm seconds), once per ``reference``."""
+    if reference.detections is None:
+        ref_det = _detector(reference.bundle, reference.options, threshold)
+        scores = ref_det.proposer.score_matrix(rgb, ref_det.prompt_ids, int(ref_det.config.chunk_size))
+        calibrated = not bool((scores > threshold).any())
+        thr = calibrated_threshold(scores, CALIBRATED_KEPT_PER_PROMPT) if calibrated else float(threshold)
+        ref_det.config.score_threshold = thr
+        reference.detections = (thr, calibrated, *_timed(ref_det, rgb))
+    return reference.detections
+
+
+def detection_check(bundle, options: SessionOptions, reference: Reference, rgb: np.ndarray, threshold: float) -> dict:
     """Both engines' final detections on the gate scene at one SAM 3 threshold: ``threshold``, or, where it
     keeps no query (random weights), the one keeping ``CALIBRATED_KEPT_PER_PROMPT`` per prompt on fp32."""
-    ref_det = _detector(bundle, ref_options, threshold)
-    scores = ref_det.proposer.score_matrix(rgb, ref_det.prompt_ids, int(ref_det.config.chunk_size))
-    calibrated = not bool((scores > threshold).any())
-    thr = calibrated_threshold(scores, CALIBRATED_KEPT_PER_PROMPT) if calibrated else float(threshold)
-    ref_det.config.score_threshold = thr
-    ref, ref_s = _timed(ref_det, rgb)
-    del ref_det
+    thr, calibrated, ref, ref_s = _reference_detections(reference, rgb, threshold)
     det = _detector(bundle, options, thr)
     got, got_s = _timed(det, rgb)
     del det

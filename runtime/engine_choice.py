@@ -125,14 +125,16 @@ def _stderr(msg: str) -> None:
     print(msg, file=sys.stderr)
 
 
-def gate_candidate(bundle, cand: dict, threads: int | None) -> dict:
-    """Gate and time one candidate. The reference passes by definition; its time is the fp32 side of the gate."""
+def gate_candidate(bundle, cand: dict, threads: int | None, reference=None) -> dict:
+    """Gate and time one candidate. The reference passes by definition; its time is the fp32 side of the gate
+    (``reference``: an ``engine_check.Reference`` shared by the candidates, so it runs once)."""
     from clon.runtime.engine_check import check_engine, first_failure
     from clon.runtime.sessions import SessionOptions
 
     if cand["engine"] == REFERENCE:
         return {**cand, "gate": "reference", "ok": True, "seconds": None}
-    report = check_engine(bundle, SessionOptions(threads=threads, engine=cand["engine"], compute=cand["compute"]))
+    report = check_engine(bundle, SessionOptions(threads=threads, engine=cand["engine"], compute=cand["compute"]),
+                          reference=reference)
     return {**cand, "gate": report["verdict"], "ok": bool(report["ok"]), "seconds": report["seconds"],
             "seconds_reference": report["seconds_fp32"], "failure": None if report["ok"] else first_failure(report),
             "random_weights": report["random_weights"]}
@@ -148,11 +150,15 @@ def gated_results(bundle, names: list[str] | None, threads: int | None, log=None
     todo = [c for c in run if (names is None or c["name"] in names) and c["name"] not in rec["results"]]
     results = dict(rec["results"])
     gated = [c for c in todo if c["engine"] != REFERENCE]
+    from clon.runtime.engine_check import Reference  # lazy: computes nothing until a candidate is gated
+    from clon.runtime.sessions import SessionOptions
+
+    reference = Reference(bundle, SessionOptions(threads=threads))
     for cand in todo:
         if cand in gated:
             (log or _stderr)(f"clon: engine gate {gated.index(cand) + 1}/{len(gated)}: {cand['name']} vs onnxruntime on a "
                              "scene of the bundle's objects (first use of this bundle on this machine)")
-        results[cand["name"]] = gate_candidate(bundle, cand, threads)
+        results[cand["name"]] = gate_candidate(bundle, cand, threads, reference)
     if todo:
         rec = write_record(path, key, results, skipped)
     return {"results": results, "skipped": skipped, "cache": str(path), "from_cache": not todo,

@@ -16,7 +16,8 @@ Coarse (MegaPose's coarse-then-refine, with CNOS/SAM-6D's template matching as t
 * translation without depth: along the ray through the box centre, at the depth where the model's
   projected box has the detection box's size (the object's diameter gives the first guess);
 * each hypothesis is scored by render-and-compare on the mask (IoU of the splatted model silhouette
-  with the mask; with depth, times the share of visible model points that agree with the depth).
+  with the mask, both rasterised by one rule on cells no finer than the points' spacing; with depth, times
+  the share of visible model points that agree with the depth).
 
 Refinement: trimmed point-to-plane ICP of the visible model points to the mask's depth with projective
 data association (KinectFusion, Newcombe et al. 2011), scene normals from the depth image, a numba
@@ -179,21 +180,31 @@ def silhouette_iou(points_cam: np.ndarray, mask_cells: np.ndarray, origin: np.nd
                            float(cell), _kk(K))
 
 
-def mask_grid(mask: np.ndarray, box_xyxy: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """The mask on a grid of ``SILHOUETTE_CELLS`` cells over the box's long side (+25 % margin): cells, grid
-    origin (pixels) and cell size (pixels)."""
+def mask_grid(mask: np.ndarray, box_xyxy: np.ndarray, min_cell: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
+    """The mask on a grid of ``SILHOUETTE_CELLS`` cells over the box's long side (+25 % margin), cells at least
+    ``min_cell`` px (``silhouette_cell_px``): cells, grid origin (pixels) and cell size (pixels). A cell is
+    in the mask when any mask pixel falls in it, the rule ``silhouette_iou`` splats the model points by:
+    with a stricter rule for the mask (say half the cell covered) the model's silhouette comes out up to a
+    cell wider all round than the mask's, and the IoU prefers a pose that shows a narrower face."""
     x0, y0, x1, y1 = (float(v) for v in box_xyxy)
-    side = max(x1 - x0, y1 - y0, 1.0) * 1.5
-    cell = side / SILHOUETTE_CELLS
+    cell = max(max(x1 - x0, y1 - y0, 1.0) * 1.5 / SILHOUETTE_CELLS, float(min_cell))
+    side = cell * SILHOUETTE_CELLS
     origin = np.array([(x0 + x1 - side) / 2, (y0 + y1 - side) / 2])
     rows, cols = box_window(box_xyxy, mask.shape)
     v, u = np.nonzero(mask[rows, cols])
     v, u = v + rows.start, u + cols.start
-    g = np.zeros((SILHOUETTE_CELLS, SILHOUETTE_CELLS), np.int64)
+    g = np.zeros((SILHOUETTE_CELLS, SILHOUETTE_CELLS), np.bool_)
     cu, cv = ((u - origin[0]) // cell).astype(np.int64), ((v - origin[1]) // cell).astype(np.int64)
     ok = (cu >= 0) & (cu < SILHOUETTE_CELLS) & (cv >= 0) & (cv < SILHOUETTE_CELLS)
-    np.add.at(g, (cv[ok], cu[ok]), 1)
-    return g >= 0.5 * cell * cell, origin, cell
+    g[cv[ok], cu[ok]] = True
+    return g, origin, cell
+
+
+def silhouette_cell_px(model_points: np.ndarray, diameter: float, z_mm: float, K: np.ndarray) -> float:
+    """The smallest silhouette cell (px) the splatted model fills without holes at depth ``z_mm``: the projected
+    point spacing. In finer cells a pose's silhouette has holes where its points fall sparse, which costs a
+    pose that shows a broad face more than one that shows a narrow face (the same points, a smaller area)."""
+    return 0.5 * point_spacing_px(model_points, diameter, z_mm, K)
 
 
 def depth_agreement(points_cam: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, cell: float, tol: float) -> float:
@@ -305,7 +316,8 @@ def coarse_hypotheses(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.nda
         zs = [translation_from_box(Rs[i * len(turn)], pts, box_xyxy, K, diameter)[2] for i in range(len(views))]
         ray = pixel_ray(K, (x0 + x1) / 2 - 0.5, (y0 + y1) / 2 - 0.5)
         ts = np.repeat(np.array([ray / ray[2] * z for z in zs]), len(turn), axis=0)
-    cells, origin, cell = mask_grid(mask, box_xyxy)
+    z_grid = float(np.linalg.norm(c)) if use_depth else K[0, 0] * diameter / np.hypot(max(x1 - x0, 1.0), max(y1 - y0, 1.0))
+    cells, origin, cell = mask_grid(mask, box_xyxy, silhouette_cell_px(pts, diameter, z_grid, K))
     depth = np.ascontiguousarray(depth_mm, np.float64) if use_depth else np.zeros((1, 1))
     scores = _score_hypotheses(pts, np.ascontiguousarray(Rs), np.ascontiguousarray(ts), cells, float(origin[0]),
                                float(origin[1]), float(cell), depth, _kk(K), point_spacing_mm(pts, diameter),
@@ -646,8 +658,8 @@ def estimate_pose(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.ndarray
     score, R, t, source = hyps[0]
     if not (refine and source == "coarse"):
         return PoseEstimate(orthonormalise(R), t, float(np.clip(score, 0, 1)), source)
-    cells, origin, cell = mask_grid(mask, box_xyxy)
     sub = np.ascontiguousarray(model_points[:: max(1, len(model_points) // COARSE_POINTS)], np.float64)
+    cells, origin, cell = mask_grid(mask, box_xyxy, silhouette_cell_px(sub, diameter, float(np.linalg.norm(t)), K))
     icp_pts = np.ascontiguousarray(model_points[:: max(1, len(model_points) // ICP_POINTS)], np.float64)
     crop = DepthCrop.of(mask, depth_mm, K)
 

@@ -121,6 +121,12 @@ class PhysicsSimBus(SimBus):
         with self._lock:
             return self.data.xpos[self.model.joint(self.object_joint).bodyid[0]].copy()
 
+    def clock(self) -> float:
+        """Simulated seconds (MuJoCo's time plus what the packets paid for and is not stepped yet): the arm's
+        time, which ``pick.execute``'s timeouts count, so a slow host does not time a motion out."""
+        with self._lock:
+            return float(self.data.time) + (self.sim_time_owed if self.packet_dt is not None else 0.0)
+
     def step_for(self, seconds: float) -> None:
         """Let the physics run for ``seconds`` of simulated time (the motors following their profiles)."""
         with self._lock:

@@ -303,12 +303,19 @@ def _choose_grasp(res: SimPickResult, cfg: PickConfig, rec: dict, xy, rgb: np.nd
     return np.asarray(grasp.centre_table if grasp.centre_table is not None else xy, float)
 
 
+# A status packet's timeout on the simulated bus (ms). The servos answer from a thread of this process, which a
+# loaded host can leave unscheduled for longer than a real bus's timeout: on a lossless link a missing answer
+# is such a stall, not a fault, and is waited for; on a lossy one (``link_loss``) a dropped packet is the fault
+# under test and the real bus's timeout applies.
+SIM_STATUS_TIMEOUT_MS = {"lossless": 5000, "lossy": 200}
+
+
 def _connect(sim: PhysicsSimBus, cal: Calibration, link_loss: float):
     """The simulator serving, its link as lossy as asked, and a ``FeetechBus`` on it with ``cal`` written."""
     sim.start()
     if link_loss:
         sim.set_link(loss=link_loss, seed=0)
-    return sim.calibrated_bus(cal, min_timeout_ms=200)
+    return sim.calibrated_bus(cal, min_timeout_ms=SIM_STATUS_TIMEOUT_MS["lossy" if link_loss else "lossless"])
 
 
 def _execute(sim: PhysicsSimBus, bus, cal: Calibration, cfg: PickConfig, steps, goals, track: "_Tracker",
@@ -321,7 +328,7 @@ def _execute(sim: PhysicsSimBus, bus, cal: Calibration, cfg: PickConfig, steps, 
             on_step(i, phase)
 
     log(f"executing {len(goals)} goals through FeetechBus on the simulated bus {sim.port}")
-    execute(bus, cal, goals, cfg, [s.label for s in steps], step_done)
+    execute(bus, cal, goals, cfg, [s.label for s in steps], step_done, clock=sim.clock)
 
 
 class _Tracker:

@@ -10,6 +10,7 @@ from clon.robot.feetech.errors import ChecksumError, MotorNotRespondingError, Mo
 from clon.robot.motor_calibration import JointLimitError, default_calibration, write_to_bus
 from clon.robot.kinematics import UnreachableError
 from clon.robot.pick import (
+    MotionError,
     NoDetectionError,
     PickConfig,
     StepCapError,
@@ -222,3 +223,31 @@ def test_locate_target_asks_the_detector_for_poses_only_with_the_intrinsics():
     locate_target(scene.image_bgr[..., ::-1], detect, "box", table)
     locate_target(scene.image_bgr[..., ::-1], detect, "box", table, 0.0, np.ones((480, 640)), np.eye(3))
     assert calls == [(False, False), (True, True)]
+
+
+
+class _StuckArm:
+    """A bus whose shoulder never leaves 2000 (blocked), answering every status read."""
+
+    def __init__(self) -> None:
+        self.polls = 0
+
+    def sync_read(self, register: str, names: list[str]) -> dict[str, int]:
+        self.polls += register == "Present_Position"
+        return {n: 0 if register == "Present_Load" else 2000 for n in names}
+
+
+def test_motion_timeouts_count_the_arms_clock_not_the_wall_clock():
+    """A simulated arm moves only while the simulation runs: on a starved host a wall-clock timeout fires on an
+    arm that has not had the time to move. The wait measures its timeout on the clock ``execute`` is given."""
+    from clon.robot.pick import _wait_reached
+
+    goal = {"shoulder_pan": 2400}
+    arm, ticks = _StuckArm(), iter(range(100_000))
+    with pytest.raises(MotionError, match="after the timeout"):  # the arm's time runs 50 ms a poll
+        _wait_reached(arm, goal, PickConfig(), 1.0, 0, 1, clock=lambda: 0.05 * next(ticks))
+    assert 19 <= arm.polls <= 21  # 1 s of the arm's time, whatever the wall clock did meanwhile
+    arm, times = _StuckArm(), iter([0.0] * 150 + [10.0] * 10)
+    with pytest.raises(MotionError):  # paused for 150 reads (~0.5 s of wall time) under a 1 ms timeout
+        _wait_reached(arm, goal, PickConfig(), 0.001, 0, 1, clock=lambda: next(times))
+    assert arm.polls >= 148

@@ -98,6 +98,31 @@ def test_auto_gates_times_caches_and_picks_a_passing_engine(toy):
     assert again["from_cache"] and again["name"] == choice["name"] and len(logs) == 2  # nothing gated again
 
 
+def test_the_fp32_side_of_the_gate_runs_once_for_every_candidate(toy, monkeypatch):
+    """Gating k engines must not run the (slowest) onnxruntime fp32 reference k times."""
+    from clon.runtime import engine_check
+
+    opened = []
+    real = engine_check.bundle_session
+
+    def counting(bundle, graph, options):
+        opened.append((graph, options.engine))
+        return real(bundle, graph, options)
+
+    monkeypatch.setattr(engine_check, "bundle_session", counting)
+    choice = ec.choose(toy, "auto", "auto", 2, log=lambda m: None)
+    assert len([c for c in choice["tried"] if c != "onnxruntime-fp32"]) == 2  # two engines gated
+    assert opened.count(("dinov3", "onnxruntime")) == 1 and opened.count(("dinov3", "openvino")) == 2
+    results = ec.gated_results(toy, None, 2)["results"]  # the cached record
+    seconds_fp32 = {t["seconds_reference"] for n, t in results.items() if n != "onnxruntime-fp32"}
+    assert len(seconds_fp32) == 1  # both compared with the same fp32 run
+    other = engine_check.Reference(toy, engine_check.SessionOptions(threads=2))
+    engine_check.check_engine(toy, engine_check.SessionOptions(threads=2, engine="openvino", compute="fp32"), reference=other)
+    engine_check.check_engine(toy, engine_check.SessionOptions(threads=2, engine="openvino", compute="fp32"), seed=1,
+                              reference=other)  # another scene: the shared fp32 outputs must not be reused
+    assert opened.count(("dinov3", "onnxruntime")) == 3
+
+
 def test_a_damaged_or_foreign_decision_is_gated_again(toy):
     ec.choose(toy, "auto", "auto", 2, log=lambda m: None)
     key = ec.decision_key(toy, ec.cpu_flags(), ec.engine_versions(), 2)

@@ -14,21 +14,21 @@ SIZE = np.array([60.0, 40.0, 20.0])
 DIAMETER = float(np.linalg.norm(SIZE))
 
 
-def box_surface(n: int, seed: int) -> np.ndarray:
+def box_surface(n: int, seed: int, size: np.ndarray = SIZE) -> np.ndarray:
     """``n`` points uniformly on the surface of the box centred at the origin (area-weighted faces)."""
     rng = np.random.default_rng(seed)
-    a, b, c = SIZE
+    a, b, c = size
     areas = np.array([b * c, b * c, a * c, a * c, a * b, a * b])
     face = rng.choice(6, size=n, p=areas / areas.sum())
-    p = (rng.random((n, 3)) - 0.5) * SIZE
+    p = (rng.random((n, 3)) - 0.5) * size
     axis, sign = face // 2, np.where(face % 2 == 0, -1.0, 1.0)
-    p[np.arange(n), axis] = sign * SIZE[axis] / 2
+    p[np.arange(n), axis] = sign * size[axis] / 2
     return p
 
 
-def render_depth(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def render_depth(R: np.ndarray, t: np.ndarray, size: np.ndarray = SIZE) -> np.ndarray:
     """Depth (mm, 0 = background) of the box at (R, t): a z-buffer over 300k surface samples."""
-    pc = box_surface(300_000, seed=1) @ R.T + t
+    pc = box_surface(300_000, seed=1, size=size) @ R.T + t
     uv = np.rint(pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]).astype(int)
     ok = (uv[:, 0] >= 0) & (uv[:, 0] < HW[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < HW[0])
     depth = np.full(HW, np.inf)
@@ -130,3 +130,49 @@ def test_hostile_geometry_gives_a_finite_pose_or_none(scene):
     for d, model, diam in ((bad, MODEL, DIAMETER), (depth * 0.01, MODEL * 50, DIAMETER * 50)):
         est = pose.estimate_pose(mask, box, R_GT[None], np.ones(1), model, diam, K, d)
         assert est is None or (np.all(np.isfinite(est.R)) and np.all(np.isfinite(est.t_mm)) and 0 <= est.score <= 1)
+
+
+# A long flat block (a jenga brick's 150 x 50 x 30 mm) lying flat under an overhead camera 684 mm away: only
+# the broad face and the camera-facing sides are seen. Standing on its 50 mm side with its top at the same
+# depth, it shows a 150 x 30 face inside the mask: that pose puts its bottom 20 mm under the table.
+FLAT = np.array([150.0, 50.0, 30.0])
+FLAT_DIAMETER = float(np.linalg.norm(FLAT))
+FLAT_MODEL = box_surface(2048, seed=2, size=FLAT)
+FLAT_T = np.array([-48.0, -17.0, 684.0])
+FACE_VIEWS = np.array([np.eye(3), rot([1, 0, 0], 90), rot([0, 1, 0], 90), rot([1, 0, 0], 180), rot([1, 0, 0], -90),
+                       rot([0, 1, 0], -90)])  # each face towards the camera
+
+
+def flat_scene(yaw_deg: float):
+    R = rot([0, 0, 1], yaw_deg) @ rot([1, 0, 0], 180)  # the 30 mm axis along the view
+    depth = render_depth(R, FLAT_T, FLAT)
+    v, u = np.nonzero(depth > 0)
+    return R, depth, depth > 0, np.array([u.min(), v.min(), u.max() + 1, v.max() + 1], float)
+
+
+def test_the_silhouette_of_the_true_pose_matches_its_mask_better_than_a_narrower_face():
+    """The mask and the splatted model are put on the grid by the same rule (any pixel / any point in a
+    cell) in cells no finer than the points' spacing: the true pose's silhouette then matches its own mask
+    and clearly beats the block stood on its side (with half a cell of mask to count, in cells finer than the
+    spacing, they scored 0.78 and 0.67: too close to outweigh the depth agreement, which cannot see the part
+    of the mask a narrower face leaves uncovered)."""
+    R, depth, mask, box = flat_scene(40.0)
+    sub = np.ascontiguousarray(FLAT_MODEL[:: len(FLAT_MODEL) // pose.COARSE_POINTS])
+    cells, origin, cell = pose.mask_grid(mask, box, pose.silhouette_cell_px(sub, FLAT_DIAMETER, FLAT_T[2], K))
+    on_side = R @ rot([1, 0, 0], 90)  # the 50 mm axis along the view, its top face at the true top's depth
+    true_iou = pose.silhouette_iou(sub @ R.T + FLAT_T, cells, origin, cell, K)
+    side_iou = pose.silhouette_iou(sub @ on_side.T + FLAT_T + [0, 0, 10.0], cells, origin, cell, K)
+    assert true_iou > 0.85 and side_iou < true_iou - 0.2
+
+
+@pytest.mark.parametrize("yaw_deg", [10.0, 40.0, 70.0, 100.0])
+def test_a_flat_block_is_estimated_lying_flat_at_its_true_depth(yaw_deg):
+    """Every face's view is a hypothesis, the descriptor ranks them all alike: the estimate must show the
+    broad face to the camera, and its translation along the view (the table normal) within 2 mm of the
+    truth (the block stood on its 50 mm side was 9.5 mm too deep, its bottom 20 mm under the table)."""
+    R, depth, mask, box = flat_scene(yaw_deg)
+    est = pose.estimate_pose(mask, box, FACE_VIEWS, np.ones(len(FACE_VIEWS)), FLAT_MODEL, FLAT_DIAMETER, K, depth,
+                             top_k=len(FACE_VIEWS))
+    assert est.source == "refined"
+    assert np.argmax(np.abs(est.R.T @ [0.0, 0.0, 1.0])) == 2  # the 30 mm axis along the view
+    assert abs(est.t_mm[2] - FLAT_T[2]) < 2.0 and np.linalg.norm(est.t_mm - FLAT_T) < 6.0

@@ -73,6 +73,10 @@ def test_lockstep_physics_advances_per_packet_not_per_wall_second():
         for _ in range(10):
             bus.read("Present_Position", "shoulder_pan")
         assert sim.data.time - t0 == pytest.approx(0.004 * (sim.packets_seen - seen0), abs=0.0021)
+        assert sim.clock() == pytest.approx(t0 + 0.004 * (sim.packets_seen - seen0), abs=1e-9)  # the arm's time
+        c0 = sim.clock()
+        time.sleep(0.2)
+        assert sim.clock() == c0  # not the wall clock: a pick's timeouts count what the arm could have moved
         bus.disconnect()
     finally:
         sim.stop()
