@@ -162,8 +162,8 @@ def check_engine(bundle, options: SessionOptions, threshold: float = SAM3_SCORE_
     ref_options = SessionOptions(threads=options.threads)
     m = bundle.manifest
     scene = gate_scene(bundle, seed=seed) if rgb is None else np.asarray(rgb)
-    key = (getattr(bundle, "manifest_sha256", None), hashlib.sha256(scene.tobytes()).hexdigest(), scene.shape, float(threshold), prompts,
-           crops, options.threads)
+    key = (getattr(bundle, "manifest_sha256", None), hashlib.sha256(scene.tobytes()).hexdigest(), scene.shape,
+           float(threshold), prompts, crops, options.threads)
     if reference is None or reference.key not in ((), key):  # () : a fresh one, keyed by its first check
         reference = Reference(bundle, ref_options)
     reference.key = key

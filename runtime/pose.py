@@ -153,14 +153,20 @@ def _kk(K: np.ndarray) -> np.ndarray:
     return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
 
 
+def box_depth_guess(box_xyxy: np.ndarray, K: np.ndarray, diameter: float) -> float:
+    """z (mm) at which an object of ``diameter`` spans the box's diagonal (pinhole: size scales as 1/z)."""
+    x0, y0, x1, y1 = (float(v) for v in box_xyxy)
+    return float(K[0, 0] * diameter / np.hypot(max(x1 - x0, 1.0), max(y1 - y0, 1.0)))
+
+
 def translation_from_box(R: np.ndarray, model_points: np.ndarray, box_xyxy: np.ndarray, K: np.ndarray,
                          diameter: float) -> np.ndarray:
     """t on the ray through the box centre at the depth where the posed model's projected box has the
-    detection box's size (pinhole: size scales as 1/z). First guess z = f * diameter / box diagonal."""
+    detection box's size (pinhole: size scales as 1/z). First guess: ``box_depth_guess``."""
     x0, y0, x1, y1 = (float(v) for v in box_xyxy)
     w, h = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
     centre = np.array([(x0 + x1) / 2 - 0.5, (y0 + y1) / 2 - 0.5])  # x1/y1-exclusive box -> pixel centres
-    z = K[0, 0] * diameter / np.hypot(w, h)
+    z = box_depth_guess(box_xyxy, K, diameter)
     rotated = model_points @ R.T
     t = pixel_ray(K, *centre) * z
     for _ in range(3):
@@ -309,14 +315,14 @@ def coarse_hypotheses(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.nda
     turn = np.einsum("ij,sjk->sik", r_ray, in_plane_spins())  # [S,3,3] R_ray S
     Rs = np.einsum("sij,vjk->vsik", turn, template_R[views]).reshape(-1, 3, 3)
     if use_depth:  # t = c - R_ray S o_v: the visible surface's centroid lands on the depth centroid
-        z = float(np.linalg.norm(c))
+        z_grid = z = float(np.linalg.norm(c))
         offsets = np.array([visible_offset(template_R[v], pts, diameter, z, K) for v in views])
         ts = c - np.einsum("sij,vj->vsi", turn, offsets).reshape(-1, 3)
     else:  # the box fixes the depth per template; the spins share it (their boxes differ little)
         zs = [translation_from_box(Rs[i * len(turn)], pts, box_xyxy, K, diameter)[2] for i in range(len(views))]
         ray = pixel_ray(K, (x0 + x1) / 2 - 0.5, (y0 + y1) / 2 - 0.5)
         ts = np.repeat(np.array([ray / ray[2] * z for z in zs]), len(turn), axis=0)
-    z_grid = float(np.linalg.norm(c)) if use_depth else K[0, 0] * diameter / np.hypot(max(x1 - x0, 1.0), max(y1 - y0, 1.0))
+        z_grid = box_depth_guess(box_xyxy, K, diameter)
     cells, origin, cell = mask_grid(mask, box_xyxy, silhouette_cell_px(pts, diameter, z_grid, K))
     depth = np.ascontiguousarray(depth_mm, np.float64) if use_depth else np.zeros((1, 1))
     scores = _score_hypotheses(pts, np.ascontiguousarray(Rs), np.ascontiguousarray(ts), cells, float(origin[0]),
