@@ -23,6 +23,7 @@ included, is a BundleError.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -43,9 +44,9 @@ from clon.artifacts.manifest import (
 )
 from clon.display import printable
 from clon.errors import funnel_errors
-from clon.fileio import PROCESS_START, atomic_output, file_sha256, process_start_time
+from clon.fileio import PROCESS_START, DropBehindFile, atomic_output, file_sha256, process_start_time
 
-__all__ = ["Bundle", "BundleError", "read_bundle", "write_bundle", "default_cache_dir", "clear_cache", "summary"]
+__all__ = ["Bundle", "BundleError", "MemberCopy", "read_bundle", "write_bundle", "default_cache_dir", "clear_cache", "summary"]
 
 _CHUNK = 1 << 22
 _MAX_ARRAYS_HEADER = 1 << 20  # safetensors JSON header: a few KB for a bundle
@@ -58,8 +59,21 @@ def default_cache_dir() -> Path:
 
 
 
-def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, Path], arrays: dict[str, np.ndarray]) -> Path:
-    """Write ``manifest`` + member ``files`` + ``arrays`` as one bundle, atomically.
+@dataclass(frozen=True)
+class MemberCopy:
+    """A member written byte for byte from another bundle and checked against that bundle's sha256 while it is
+    copied: carrying a graph over needs neither an extraction nor a separate hashing pass."""
+
+    bundle: Path
+    name: str
+    sha256: str
+    size: int
+
+
+def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, Path | MemberCopy],
+                 arrays: dict[str, np.ndarray]) -> Path:
+    """Write ``manifest`` + member ``files`` (a file, or a ``MemberCopy`` of another bundle's member) + ``arrays``
+    as one bundle, atomically.
 
     The manifest's ``members`` are filled in here. A crash or a full disk leaves no file at ``path``
     (only a removed temp file), never a bundle that looks valid.
@@ -67,12 +81,12 @@ def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, P
     from safetensors.numpy import save_file
 
     path = Path(path)
-    for name in files:
+    for name, src in files.items():
         check_member_name(name)
         if name in (MANIFEST, ARRAYS):
             raise BundleError(f"bundle member {name!r} is written by write_bundle itself")
-        if not Path(files[name]).is_file():
-            raise BundleError(f"bundle member {name!r}: source file {files[name]} does not exist")
+        if not (isinstance(src, MemberCopy) or Path(src).is_file()):
+            raise BundleError(f"bundle member {name!r}: source file {src} does not exist")
     members: dict[str, Member] = {}
     try:
         with atomic_output(path) as tmp:
@@ -80,17 +94,15 @@ def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, P
             try:
                 save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp_arrays))
                 _check_written_arrays(tmp_arrays, manifest, str(path))
-                sources = {ARRAYS: tmp_arrays, **{k: Path(v) for k, v in files.items()}}
-                with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+                sources = {ARRAYS: tmp_arrays, **files}
+                with DropBehindFile(tmp) as out, zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED,
+                                                                 allowZip64=True) as zf:
                     for name, src in sources.items():
-                        h = hashlib.sha256()
-                        size = 0
-                        with open(src, "rb") as fin, zf.open(name, "w", force_zip64=True) as fout:
-                            for chunk in iter(lambda: fin.read(_CHUNK), b""):
-                                h.update(chunk)
-                                size += len(chunk)
-                                fout.write(chunk)
-                        members[name] = Member(h.hexdigest(), size)
+                        with _open_source(src) as read, zf.open(name, "w", force_zip64=True) as fout:
+                            members[name] = _copy_hashed(read, fout)
+                        if isinstance(src, MemberCopy) and members[name] != Member(src.sha256, src.size):
+                            raise BundleError(f"{src.bundle}: member {src.name!r} fails its sha256 check "
+                                              "(tampered or damaged)")
                     final = Manifest(**{**manifest.__dict__, "members": members})
                     text = json.dumps(final.to_json(), indent=1, sort_keys=True, default=_json_default)
                     parse_manifest(json.loads(text), str(path))  # the writer never writes what the reader refuses
@@ -100,6 +112,36 @@ def write_bundle(path: str | os.PathLike, manifest: Manifest, files: dict[str, P
     except OSError as exc:
         raise BundleError(f"could not write bundle {path}: {exc}") from exc
     return path
+
+
+@contextlib.contextmanager
+def _open_source(src: Path | MemberCopy):
+    """A source's chunk reader; a member of another bundle is read through zipfile, whose failures (a damaged
+    header, a CRC mismatch) become one BundleError naming that bundle and member."""
+    if not isinstance(src, MemberCopy):
+        with open(src, "rb") as f:
+            yield lambda: f.read(_CHUNK)
+        return
+    what = f"{src.bundle}: member {src.name!r} cannot be read"
+    with contextlib.ExitStack() as stack:
+        with funnel_errors(what, BundleError):
+            zf = stack.enter_context(zipfile.ZipFile(src.bundle))
+            fin = stack.enter_context(zf.open(src.name))
+
+        def read() -> bytes:
+            with funnel_errors(what, BundleError):
+                return fin.read(_CHUNK)
+
+        yield read
+
+
+def _copy_hashed(read, fout) -> Member:
+    h, size = hashlib.sha256(), 0
+    for chunk in iter(read, b""):
+        h.update(chunk)
+        size += len(chunk)
+        fout.write(chunk)
+    return Member(h.hexdigest(), size)
 
 
 def _check_written_arrays(arrays_file: Path, manifest: Manifest, where: str) -> None:
@@ -289,6 +331,11 @@ class Bundle:
             raise BundleError(f"{self.path}: bundle has no member {name!r} (members: {', '.join(sorted(self.members))})")
         return self.members[name]
 
+    def member_copy(self, name: str) -> MemberCopy:
+        """``name`` to be written into another bundle as it is (``write_bundle`` checks it while copying)."""
+        meta = self._require(name)
+        return MemberCopy(self.path, name, meta.sha256, meta.size)
+
     def member_bytes(self, name: str) -> bytes:
         """Read a member into memory and verify its checksum (for small members)."""
         meta = self._require(name)
@@ -318,19 +365,15 @@ class Bundle:
         meta = self.members[name]
         dest.parent.mkdir(parents=True, exist_ok=True)
         tmp = dest.with_name(f".{dest.name}.{os.getpid()}.{id(self)}.part")  # the name remove_stale_parts reads
-        h = hashlib.sha256()
         done = False
         try:
-            with funnel_errors(f"{self.path}: member {name!r} cannot be read", BundleError):
-                try:
-                    with zipfile.ZipFile(self.path) as zf, zf.open(name) as fin, open(tmp, "wb") as fout:
-                        for chunk in iter(lambda: fin.read(_CHUNK), b""):
-                            h.update(chunk)
-                            fout.write(chunk)
-                except OSError as exc:
-                    raise BundleError(f"{self.path}: cannot extract member {name!r} to {dest.parent}: "
-                                      f"{exc.strerror or exc}") from exc
-            if h.hexdigest() != meta.sha256:
+            try:
+                with _open_source(self.member_copy(name)) as read, DropBehindFile(tmp) as fout:
+                    got = _copy_hashed(read, fout)
+            except OSError as exc:
+                raise BundleError(f"{self.path}: cannot extract member {name!r} to {dest.parent}: "
+                                  f"{exc.strerror or exc}") from exc
+            if got != meta:
                 raise BundleError(f"{self.path}: member {name!r} fails its sha256 check (tampered or damaged)")
             try:
                 os.replace(tmp, dest)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import json
 import os
 import re
@@ -226,6 +227,36 @@ def loads_json_strict(text: str | bytes) -> Any:
     """``json.loads`` that refuses a key given twice in one object (a ``ValueError``, like a syntax error),
     so a hand-edited calibration or manifest never means something other than what it shows."""
     return json.loads(text, object_pairs_hook=_refuse_duplicate_keys)
+
+
+DROP_BEHIND_BYTES = 64 << 20
+
+
+class DropBehindFile(io.FileIO):
+    """A file for multi-GB streamed writes (a bundle, its extracted graphs) that flushes what it has written
+    and drops it from the page cache every ``DROP_BEHIND_BYTES``. Growing the page cache by gigabytes of
+    dirty pages costs the kernel far more than the copy itself: on this project's VM, 2 GB written took 21 s
+    (20 s of it system time) buffered and 1.4 s dropping behind. The same few pages are reused instead."""
+
+    def __init__(self, path: str | os.PathLike, mode: str = "w+b") -> None:
+        super().__init__(path, mode)
+        self._unsynced = 0
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        done = 0
+        while done < len(view):  # a raw write may be short; the callers (zipfile) expect every byte written
+            done += super().write(view[done:])
+        self._unsynced += done
+        if self._unsynced >= DROP_BEHIND_BYTES:
+            self.drop_behind()
+        return done
+
+    def drop_behind(self) -> None:
+        getattr(os, "fdatasync", os.fsync)(self.fileno())
+        if hasattr(os, "posix_fadvise"):  # Linux; elsewhere the pages stay cached, which is only slower
+            os.posix_fadvise(self.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+        self._unsynced = 0
 
 
 def hash_file(h, path: str | os.PathLike, chunk: int = 1 << 22):

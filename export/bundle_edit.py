@@ -15,12 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from clon.artifacts.bundle import Bundle, read_bundle
+from clon.artifacts.bundle import Bundle, MemberCopy, read_bundle
 from clon.artifacts.manifest import GENERIC_OBJECT_ID, TOKENIZER_MEMBER, CueRecord
 from clon.artifacts.object_set import load_object, read_manifest
 from clon.display import printable
 from clon.errors import ClonError
-from clon.export.pack import OBJECT_ARRAYS, PROMPT_ARRAYS, ObjectRows, assemble, describe_objects, write_packed
+from clon.export.pack import (
+    OBJECT_ARRAYS, PROMPT_ARRAYS, KeptGraph, ObjectRows, assemble, describe_objects, write_packed,
+)
 from clon.runtime.sessions import SessionOptions
 
 
@@ -30,24 +32,34 @@ class BundleEditError(ClonError):
 
 @dataclass
 class BundleGraphs:
-    """A bundle's graphs extracted (sha256-checked) to the cache, with what a re-pack needs to keep them."""
+    """A bundle's graphs as a re-pack needs them: the ones to run as (sha256-checked) cache files, every one as
+    the same members byte for byte."""
 
     paths: dict[str, Path]
+    kept: dict[str, KeptGraph]
+    tokenizer: Path | MemberCopy | None
     external_data: dict[str, list[Path]]
-    tokenizer: Path | None
-    identities: dict[str, dict]
 
 
-def bundle_graphs(bundle: Bundle, names=None) -> BundleGraphs:
-    """The graphs ``names`` (default: all) of ``bundle``, as files: written into a new bundle they are the
-    same members byte for byte (same names, same content)."""
+def bundle_graphs(bundle: Bundle, names=None, run=None) -> BundleGraphs:
+    """The graphs ``names`` (default: all) of ``bundle``. Those in ``run`` (default: all) are extracted to the cache
+    (checked there); the others are copied member to member when written, checked against the bundle's sha256
+    as they are copied: a graph that is only carried over costs no extraction and no separate hashing pass."""
     m = bundle.manifest
     names = list(m.graphs) if names is None else list(names)
-    paths = {g: bundle.graph_path(g) for g in names}
-    external = {g: [paths[g].parent / e.rsplit("/", 1)[-1] for e in m.graphs[g].external_data] for g in names}
-    tokenizer = bundle.member_path(TOKENIZER_MEMBER) if bundle.has(TOKENIZER_MEMBER) and "sam3_text" in names else None
-    identities = {g: m.graphs[g].identity for g in names if m.graphs[g].identity is not None}
-    return BundleGraphs(paths, external, tokenizer, identities)
+    run = set(names if run is None else run) & set(names)
+    paths = {g: bundle.graph_path(g) for g in names if g in run}
+    external = {g: [paths[g].parent / e.rsplit("/", 1)[-1] for e in m.graphs[g].external_data] for g in paths}
+    kept = {}
+    for g in names:
+        spec = m.graphs[g]
+        members = (spec.member, *spec.external_data)
+        kept[g] = KeptGraph(spec, {k: paths[g].parent / k.rsplit("/", 1)[-1] if g in paths else bundle.member_copy(k)
+                                   for k in members})
+    tokenizer = None
+    if bundle.has(TOKENIZER_MEMBER) and "sam3_text" in names:
+        tokenizer = bundle.member_path(TOKENIZER_MEMBER) if "sam3_text" in run else bundle.member_copy(TOKENIZER_MEMBER)
+    return BundleGraphs(paths, kept, tokenizer, external)
 
 
 def preprocessing_of(bundle: Bundle) -> dict:
@@ -149,8 +161,8 @@ def edit_bundle(bundle_path, out_path, *, remove=(), add_from: str | Path | None
             _check_new(rows, o, where, replacing=replace)
     if not rows and not new:
         raise BundleEditError(f"{where}: removing {', '.join(map(printable, removed))} would leave no object")
-    graphs = bundle_graphs(bundle)
     m = bundle.manifest
+    graphs = bundle_graphs(bundle, run=[g for g in ("dinov3", "sam3_text") if new and g in m.graphs])
     patch_dtype = str(bundle.arrays["template_patches"].dtype)  # as the bundle stores them (float16 from clon export)
     fresh = _describe_new(add_from, new, graphs, patch_dtype, session_options) if new else []
     old_name = rows[position].name if position is not None else None
@@ -168,10 +180,9 @@ def edit_bundle(bundle_path, out_path, *, remove=(), add_from: str | Path | None
     if extra.pop("precision_gate", None) is not None:
         notes.append(f"{m.precision} bundle: the precision gate is not re-run on the new templates (it needs the "
                      f"fp32 descriptor graph); a fresh `clon export --precision {m.precision}` runs it")
-    path = write_packed(out_path, graphs.paths, graphs.tokenizer, packed.arrays, packed.objects, packed.prompts, packed.cues,
+    path = write_packed(out_path, graphs.kept, graphs.tokenizer, packed.arrays, packed.objects, packed.prompts, packed.cues,
                         model_info=m.models, preprocessing=preprocessing_of(bundle), precision=m.precision,
-                        parity=m.parity, extra_manifest=extra, identities=graphs.identities,
-                        external_data=graphs.external_data)
+                        parity=m.parity, extra_manifest=extra)
     added = [r.name for r in fresh]
     return EditResult(Path(path), added, removed + ([old_name] if old_name else []), m.cues, packed.cues, notes,
                       m.random_weights)

@@ -15,10 +15,10 @@ import numpy as np
 from tqdm import tqdm
 
 from clon import __version__
-from clon.artifacts.bundle import write_bundle
+from clon.artifacts.bundle import MemberCopy, write_bundle
 from clon.artifacts.manifest import (
-    GENERIC_OBJECT_ID, SALIENCY_GRAPH, SAM3_GRAPHS, TOKENIZER_MEMBER, CueRecord, DescriptorPreprocessing, DescriptorSpec, Manifest,
-    ObjectEntry, PromptEntry, SaliencyPreprocessing, Sam3Preprocessing, graph_spec,
+    GENERIC_OBJECT_ID, SALIENCY_GRAPH, SAM3_GRAPHS, TOKENIZER_MEMBER, CueRecord, DescriptorPreprocessing, DescriptorSpec, GraphSpec,
+    Manifest, ObjectEntry, PromptEntry, SaliencyPreprocessing, Sam3Preprocessing, graph_spec,
 )
 from clon.artifacts.object_set import ObjectSetMemory, load_object_set
 from clon.display import printable
@@ -271,15 +271,28 @@ def pack_bundle(
     )
 
 
-def graph_members(graphs: dict[str, Path], identities: dict[str, dict] | None = None,
-                  external_data: dict[str, list[Path]] | None = None) -> tuple[dict[str, Path], dict]:
-    """Bundle members of the graph files (each .onnx with its external-data files beside it) and the
-    manifest's ``graphs`` block (with each graph's input/output signature). ``external_data`` names a
+@dataclass(frozen=True)
+class KeptGraph:
+    """A graph carried over from another bundle as it is: its manifest spec (signature, identity, external data)
+    and its members' sources, so writing it needs no onnx package and no re-export."""
+
+    spec: GraphSpec
+    files: dict[str, Path | MemberCopy]
+
+
+def graph_members(graphs: dict[str, Path | KeptGraph], identities: dict[str, dict] | None = None,
+                  external_data: dict[str, list[Path]] | None = None) -> tuple[dict[str, Path | MemberCopy], dict]:
+    """Bundle members of the graph files (each .onnx with its external-data files beside it, or a ``KeptGraph``)
+    and the manifest's ``graphs`` block (with each graph's input/output signature). ``external_data`` names a
     graph's data files where they are known already (an earlier bundle's manifest), so that path needs
     no onnx package."""
-    files: dict[str, Path] = {}
+    files: dict[str, Path | MemberCopy] = {}
     specs = {}
     for name, path in graphs.items():
+        if isinstance(path, KeptGraph):
+            files.update(path.files)
+            specs[name] = path.spec
+            continue
         path = Path(path)
         if not path.is_file():
             raise PackError(f"graph {name!r}: file {path} does not exist")
@@ -325,7 +338,7 @@ def descriptor_spec(model_info: dict, arrays: dict[str, np.ndarray]) -> Descript
     )
 
 
-def write_packed(out_path, graphs: dict[str, Path], tokenizer: Path | None, arrays: dict[str, np.ndarray],
+def write_packed(out_path, graphs: dict[str, Path | KeptGraph], tokenizer: Path | MemberCopy | None, arrays: dict[str, np.ndarray],
                  objects: list[ObjectEntry], prompts: list[PromptEntry], cue_values: CueRecord, *,
                  model_info: dict, preprocessing: dict | None, precision: str, parity: dict | None = None,
                  extra_manifest: dict | None = None, identities: dict[str, dict] | None = None,
@@ -333,7 +346,7 @@ def write_packed(out_path, graphs: dict[str, Path], tokenizer: Path | None, arra
     """Write the manifest, graphs and arrays as one bundle: the one writer of the bundle contract."""
     files, specs = graph_members(graphs, identities, external_data)
     if tokenizer is not None:
-        files[TOKENIZER_MEMBER] = Path(tokenizer)
+        files[TOKENIZER_MEMBER] = tokenizer if isinstance(tokenizer, MemberCopy) else Path(tokenizer)
     sam3_prep, descriptor_prep = _preprocessing(preprocessing)
     manifest = Manifest(
         clon_version=__version__,

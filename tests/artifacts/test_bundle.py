@@ -151,6 +151,35 @@ def test_tampered_member_fails_checksum(bundle_file, tmp_path):
         b.graph_path("dinov3")
 
 
+def test_member_copy_is_written_byte_for_byte_and_checked_while_it_is_copied(bundle_file, tmp_path):
+    """A member carried over from another bundle is copied from that bundle's file, not from a cache, and a member
+    whose bytes no longer match that bundle's sha256 fails the write, which then leaves no file."""
+    from clon.artifacts.bundle import MemberCopy
+
+    path, arrays, graph, data = bundle_file
+    b = read_bundle(path, cache_dir=tmp_path / "cache")
+    out = tmp_path / "copied.clon"
+    files = {"models/g.onnx": b.member_copy("models/g.onnx"), "models/g.onnx.data": data}
+    write_bundle(out, b.manifest, files, arrays)
+    assert not (tmp_path / "cache").exists()  # nothing extracted to copy it
+    copied = read_bundle(out, cache_dir=tmp_path / "cache2")
+    assert copied.members["models/g.onnx"] == b.members["models/g.onnx"]
+    assert copied.graph_path("dinov3").read_bytes() == graph.read_bytes()
+    raw = bytearray(path.read_bytes())
+    raw[raw.find(bytes(range(256))) + 10] ^= 0xFF  # one byte of the stored graph, the manifest unchanged
+    bad = tmp_path / "bad.clon"
+    bad.write_bytes(bytes(raw))
+    out2 = tmp_path / "from-bad.clon"
+    src = read_bundle(bad, cache_dir=tmp_path / "cache3").member_copy("models/g.onnx")
+    with pytest.raises(BundleError, match=r"bad\.clon: member 'models/g\.onnx' (fails its sha256|cannot be read)"):
+        write_bundle(out2, b.manifest, {"models/g.onnx": src, "models/g.onnx.data": data}, arrays)
+    assert not out2.exists()
+    stale = MemberCopy(path, "models/g.onnx", "0" * 64, b.members["models/g.onnx"].size)  # good bytes, another sha256
+    with pytest.raises(BundleError, match="fails its sha256 check"):
+        write_bundle(out2, b.manifest, {"models/g.onnx": stale, "models/g.onnx.data": data}, arrays)
+    assert not out2.exists()
+
+
 @pytest.mark.parametrize("schema,word", [(99, "newer"), (1, "older")])
 def test_other_schema_refused(bundle_file, tmp_path, schema, word):
     bad = rewrite(bundle_file[0], tmp_path / "s.clon", lambda m: m.update(schema=schema))

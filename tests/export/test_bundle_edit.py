@@ -133,6 +133,26 @@ def test_add_equals_a_fresh_pack_of_the_whole_set(bundles, sets, tmp_path, capsy
     assert {g.identity["model"]["weights"] for g in read_bundle(out).manifest.graphs.values()} == {"random-tiny"}
 
 
+def cached_files(cache: Path) -> set[str]:
+    return {p.name for p in cache.rglob("*") if p.is_file()} if cache.exists() else set()
+
+
+def test_an_edit_extracts_only_the_graphs_it_runs(bundles, sets, tmp_path, monkeypatch):
+    """The vision, decoder and mask graphs are only carried over: copied member to member (checked against the
+    bundle's sha256 as they are copied), never extracted to the cache; a removal runs no graph at all."""
+    monkeypatch.setenv("CLON_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "removed.clon"
+    assert main(["bundle", "remove", str(bundles["abc"]), "can", "--out", str(out)]) == 0
+    assert cached_files(tmp_path / "cache") == set()
+    assert graph_member_bytes(out) == graph_member_bytes(bundles["abc"])
+    out = tmp_path / "added.clon"
+    assert main(["bundle", "add", str(bundles["ab"]), "--objects", str(sets["abc"]), "--out", str(out)]) == 0
+    graphs = read_bundle(bundles["ab"]).manifest.graphs
+    run = {Path(m).name for g in ("dinov3", "sam3_text") for m in (graphs[g].member, *graphs[g].external_data)}
+    assert len(graphs) >= 4 and cached_files(tmp_path / "cache") == run | {"tokenizer.json"}
+    assert graph_member_bytes(out) == graph_member_bytes(bundles["ab"])
+
+
 def test_remove_equals_a_fresh_pack_without_the_object(bundles, tmp_path):
     out = tmp_path / "removed.clon"
     assert main(["bundle", "remove", str(bundles["abc"]), "can", "--out", str(out)]) == 0
