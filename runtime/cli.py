@@ -196,7 +196,7 @@ def prompt_text_encoder(bundle, prompts, threads):
 def build_detector(args):
     from clon.artifacts.bundle import read_bundle
     from clon.runtime.detector import Detector
-    from clon.runtime.sessions import SessionOptions
+    from clon.runtime.engine_choice import session_options
 
     check_bundle_path(args.bundle)
     prompts = [parse_add_prompt(spec) for spec in args.add_prompt]  # before the (slow) bundle load
@@ -208,8 +208,8 @@ def build_detector(args):
     bundle = read_bundle(args.bundle)
     encoder = prompt_text_encoder(bundle, prompts, args.threads)
     choice = choose_engine(args, bundle)
-    options = SessionOptions(providers=tuple(s.strip() for s in args.providers.split(",") if s.strip()), threads=args.threads,
-                             opt_level=args.opt_level, engine=choice["engine"], compute=choice["compute"])
+    options = session_options(choice, args.threads, opt_level=args.opt_level,
+                              providers=tuple(s.strip() for s in args.providers.split(",") if s.strip()))
     det = Detector.from_bundle(bundle, _cfg.DetectorConfig(**cfg), session_options=options,
                                proposals=getattr(args, "proposals", None))
     det.engine_choice = choice  # stated in every output (the detections' meta JSON, the server's /health)

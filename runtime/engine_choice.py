@@ -4,7 +4,8 @@ that passes, and remember the decision.
 Candidates: onnxruntime on the bundle's own graphs (the gate's reference: fp32 for an fp32 bundle, int8 for
 an int8 one), OpenVINO fp32, and OpenVINO bf16 where the CPU has bf16 matrix units (``amx_bf16`` /
 ``avx512_bf16`` in /proc/cpuinfo and OpenVINO's BF16 capability). Each is gated by ``engine_check`` on a
-scene of the bundle's own objects and timed on it (a warm detection). The record is cached as JSON under
+scene of the bundle's own objects and timed on it (a warm detection). Where OpenVINO bf16 fails on some graphs
+but not all, ``openvino-bf16-mixed`` (those graphs in fp32) is gated too (``mixed_candidate``). The record is cached as JSON under
 ``<CLON_CACHE>/engine_choice/``, keyed on the bundle's manifest sha256, the engine versions and the CPU
 flags, and verified like the graph cache: a record whose key or content hash does not match is gated
 again (with a warning), never trusted. An explicit engine that failed the gate is refused by name unless
@@ -26,6 +27,7 @@ REFERENCE = "onnxruntime"
 CPU_FLAGS = ("amx_bf16", "amx_int8", "amx_tile", "avx512_bf16", "avx512_vnni", "avx512f", "avx2")
 SCHEMA = "clon.engine-choice/1"
 UNSAFE_FLAG = "--unsafe-skip-engine-gate"
+BF16, MIXED = "openvino-bf16", "openvino-bf16-mixed"
 GATED_GRAPHS = ("sam3_vision", "sam3_text", "sam3_decoder", "sam3_mask", "dinov3")  # sam3_text runs at export
 
 
@@ -129,15 +131,35 @@ def gate_candidate(bundle, cand: dict, threads: int | None, reference=None) -> d
     """Gate and time one candidate. The reference passes by definition; its time is the fp32 side of the gate
     (``reference``: an ``engine_check.Reference`` shared by the candidates, so it runs once)."""
     from clon.runtime.engine_check import check_engine, first_failure
-    from clon.runtime.sessions import SessionOptions
 
     if cand["engine"] == REFERENCE:
         return {**cand, "gate": "reference", "ok": True, "seconds": None}
-    report = check_engine(bundle, SessionOptions(threads=threads, engine=cand["engine"], compute=cand["compute"]),
-                          reference=reference)
+    report = check_engine(bundle, session_options(cand, threads), reference=reference)
     return {**cand, "gate": report["verdict"], "ok": bool(report["ok"]), "seconds": report["seconds"],
             "seconds_reference": report["seconds_fp32"], "failure": None if report["ok"] else first_failure(report),
-            "random_weights": report["random_weights"]}
+            "random_weights": report["random_weights"], "graphs": [r["graph"] for r in report["graphs"]],
+            "failed_graphs": [r["graph"] for r in report["graphs"] if not r["ok"]]}
+
+
+def mixed_candidate(results: dict) -> dict | None:
+    """OpenVINO bf16 with the graphs that failed its gate in fp32, when bf16 failed on some graphs but not all:
+    the encoder, which is most of an image's time, keeps the matrix units when only another graph's outputs
+    drift (e.g. a decoder's presence logits). Gated as a whole like any candidate; None when not applicable."""
+    bf16 = results.get(BF16)
+    if bf16 is None or bf16["ok"] or MIXED in results:
+        return None
+    failed = bf16.get("failed_graphs") or []
+    if not failed or len(failed) >= len(bf16.get("graphs") or []):
+        return None
+    return {"name": MIXED, "engine": "openvino", "compute": "bf16", "precision": "bf16", "fp32_graphs": list(failed)}
+
+
+def session_options(choice: dict, threads: int | None = None, **kw):
+    """SessionOptions that run what a candidate or a choice names (its per-graph fp32 fallbacks included)."""
+    from clon.runtime.sessions import SessionOptions
+
+    return SessionOptions(threads=threads, engine=choice["engine"], compute=choice["compute"],
+                          fp32_graphs=tuple(choice.get("fp32_graphs") or ()), **kw)
 
 
 def gated_results(bundle, names: list[str] | None, threads: int | None, log=None) -> dict:
@@ -159,6 +181,12 @@ def gated_results(bundle, names: list[str] | None, threads: int | None, log=None
             (log or _stderr)(f"clon: engine gate {gated.index(cand) + 1}/{len(gated)}: {cand['name']} vs onnxruntime on a "
                              "scene of the bundle's objects (first use of this bundle on this machine)")
         results[cand["name"]] = gate_candidate(bundle, cand, threads, reference)
+    mixed = mixed_candidate(results) if names is None else None
+    if mixed is not None:
+        (log or _stderr)(f"clon: engine gate: {MIXED} (bf16, with {', '.join(mixed['fp32_graphs'])} in fp32: bf16 failed "
+                         "the gate there) vs onnxruntime")
+        results[MIXED] = gate_candidate(bundle, mixed, threads, reference)
+        todo.append(mixed)
     if todo:
         rec = write_record(path, key, results, skipped)
     return {"results": results, "skipped": skipped, "cache": str(path), "from_cache": not todo,
@@ -209,21 +237,20 @@ def choose(bundle, engine: str, compute: str, threads: int | None, unsafe_skip_g
     tried = {n: {"gate": r["gate"], "ok": r["ok"], "seconds": seconds_of(r, got["results"]), "failure": r.get("failure")}
              for n, r in got["results"].items()}
     return {"requested": engine, "name": pick["name"], "engine": pick["engine"], "compute": pick["compute"],
-            "precision": pick["precision"], "gate": pick["gate"], "ok": True, "tried": tried, "skipped": got["skipped"],
-            "cache": got["cache"], "from_cache": got["from_cache"]}
+            "precision": pick["precision"], "fp32_graphs": list(pick.get("fp32_graphs") or []), "gate": pick["gate"],
+            "ok": True, "tried": tried, "skipped": got["skipped"], "cache": got["cache"], "from_cache": got["from_cache"]}
 
 
 def describe(choice: dict) -> str:
     """One line for stderr: what runs the graphs and why."""
     how = "chosen by --engine auto (the fastest that passed the gate)" if choice["requested"] == "auto" else "as asked"
     cached = " (decision cached)" if choice.get("from_cache") else ""
-    return f"clon: engine {choice['name']} {how}; gate: {choice['gate']}{cached}"
+    fp32 = f" ({', '.join(choice['fp32_graphs'])} in fp32)" if choice.get("fp32_graphs") else ""
+    return f"clon: engine {choice['name']}{fp32} {how}; gate: {choice['gate']}{cached}"
 
 
 def auto_session_options(bundle, threads: int | None = None, log=None):
     """(SessionOptions, choice) of ``--engine auto`` for callers without engine flags (``clon robot pick``)."""
-    from clon.runtime.sessions import SessionOptions
-
     choice = choose(bundle, "auto", "auto", threads, log=log)
     (log or _stderr)(describe(choice))
-    return SessionOptions(threads=threads, engine=choice["engine"], compute=choice["compute"]), choice
+    return session_options(choice, threads), choice

@@ -7,7 +7,7 @@ import ctypes
 import ctypes.util
 import functools
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import onnxruntime as ort
@@ -59,6 +59,7 @@ class SessionOptions:
     release_buffers: bool = True
     engine: str = "onnxruntime"  # or "openvino" (runtime/openvino_engine.py)
     compute: str = "auto"  # openvino: "auto" (bf16 where the CPU has the units, else fp32), "fp32", "bf16"
+    fp32_graphs: tuple[str, ...] = ()  # openvino bf16: graphs run in fp32 instead (those bf16 failed the gate on)
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -71,6 +72,12 @@ class SessionOptions:
             raise ClonError(f"graph optimisation level {self.opt_level!r} is not one of {sorted(OPT_LEVELS)}")
         if self.threads is not None and self.threads < 1:
             raise ClonError(f"threads must be >= 1, got {self.threads}")
+        if self.fp32_graphs and self.engine != "openvino":
+            raise ClonError("fp32_graphs needs engine 'openvino' (onnxruntime runs the bundle's own precision)")
+
+    def for_graph(self, graph: str) -> "SessionOptions":
+        """The options one graph runs with: fp32 where it is among ``fp32_graphs``."""
+        return replace(self, compute="fp32", fp32_graphs=()) if graph in self.fp32_graphs else self
 
 
 def resolve_providers(names) -> list[str]:
@@ -142,7 +149,7 @@ def bundle_session(bundle, graph: str, options: SessionOptions | None = None) ->
     """A session of one of ``bundle``'s graphs, refused unless its input/output names are the contract's
     and its static dimensions agree with the manifest and the arrays (a graph swapped for another one,
     or arrays of another export, fail here, not with a shape error mid-detection)."""
-    session = make_session(bundle.graph_path(graph), options)
+    session = make_session(bundle.graph_path(graph), (options or SessionOptions()).for_graph(graph))
     spec = bundle.manifest.graphs[graph]
     got = (tuple(i.name for i in session.get_inputs()), tuple(o.name for o in session.get_outputs()))
     if got != (spec.inputs, spec.outputs):

@@ -26,7 +26,8 @@ from clon.runtime.text_encoder import TOKENIZER_MEMBER, load_tokenizer
 
 def session_options(spec: dict):
     return SessionOptions(providers=tuple(spec.get("providers") or ("cpu",)), threads=spec.get("threads"),
-                          engine=spec.get("engine") or "onnxruntime", compute=spec.get("compute") or "auto")
+                          engine=spec.get("engine") or "onnxruntime", compute=spec.get("compute") or "auto",
+                          fp32_graphs=tuple(spec.get("fp32_graphs") or ()))
 
 
 def _graph_paths(bundle) -> dict[str, Path]:

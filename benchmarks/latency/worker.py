@@ -110,7 +110,7 @@ def run_worker(spec: dict) -> dict:
 
         engine = choose(bundle, "auto", "auto", spec.get("threads"), log=progress)
         engine["gate_s"] = time.perf_counter() - t_gate
-        spec = {**spec, "engine": engine["engine"], "compute": engine["compute"]}
+        spec = {**spec, "engine": engine["engine"], "compute": engine["compute"], "fp32_graphs": engine["fp32_graphs"]}
         progress(f"{spec['name']}: --engine auto chose {engine['name']} (gate: {engine['gate']}) in {engine['gate_s']:.1f} s")
     proposer, descriptor, keep_alive = build_path(spec, bundle)
     load_s = time.perf_counter() - t_load - (engine or {}).get("gate_s", 0.0)

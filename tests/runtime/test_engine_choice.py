@@ -191,3 +191,51 @@ def test_health_states_the_engine_choice():
     det = SimpleNamespace(templates=SimpleNamespace(obj_ids=[1], names=["duck"]), random_weights=True, source="sam3",
                           calibration=None, engine_choice={"name": "openvino-bf16", "gate": "passed"})
     assert _health(det)["engine"] == {"name": "openvino-bf16", "gate": "passed"}
+
+
+@pytest.fixture
+def decoder_broken_in_bf16(monkeypatch):
+    """OpenVINO bf16 returns the SAM 3 decoder's outputs with 20 % noise; every other graph, and fp32, untouched."""
+    from clon.runtime.openvino_engine import OpenVINOSession
+
+    real = OpenVINOSession.run
+
+    def run(self, output_names, feeds, run_options=None):
+        outs = real(self, output_names, feeds, run_options)
+        if self.precision != "bf16" or "presence_logits" not in [o.name for o in self.get_outputs()]:
+            return outs
+        rng = np.random.default_rng(0)
+        return [o + 0.2 * np.ptp(o) * rng.standard_normal(o.shape).astype(o.dtype) if o.dtype.kind == "f" else o
+                for o in outs]
+
+    monkeypatch.setattr(OpenVINOSession, "run", run)
+    monkeypatch.setattr("clon.runtime.openvino_engine.cpu_has_bf16", lambda: True)
+
+
+def test_bf16_failing_on_one_graph_is_gated_again_with_that_graph_in_fp32(tiny_export, tiny_models, tmp_path,
+                                                                          monkeypatch, decoder_broken_in_bf16):
+    """bf16 broken on the decoder only: auto gates "openvino-bf16-mixed" (the decoder in fp32, the rest bf16), which
+    passes; sessions made from the choice run the decoder in fp32 and the vision graph in bf16."""
+    from clon.artifacts.bundle import read_bundle
+    from clon.benchmarks.latency.synthetic import write_bench_bundle
+    from clon.export.graphs import preprocessing_metadata
+    from clon.runtime.sessions import bundle_session
+
+    monkeypatch.setenv("CLON_CACHE", str(tmp_path / "cache"))
+    sam3, dino = tiny_models
+    path = write_bench_bundle(tmp_path / "b.clon", tiny_export.graphs, tiny_export.tokenizer, 2,
+                              {"sam3": sam3.info, "dinov3": dino.info}, preprocessing_metadata(sam3, dino), "fp32")
+    bundle = read_bundle(path)
+    logs = []
+    options, choice = ec.auto_session_options(bundle, 2, log=logs.append)
+    bf16 = choice["tried"]["openvino-bf16"]
+    assert not bf16["ok"] and "sam3_decoder" in bf16["failure"]
+    mixed = choice["tried"][ec.MIXED]
+    assert mixed["ok"] and mixed["gate"] == "passed", mixed
+    record = ec.gated_results(bundle, None, 2)
+    assert record["from_cache"] and record["results"][ec.MIXED]["fp32_graphs"] == ["sam3_decoder"]
+    assert any("openvino-bf16-mixed (bf16, with sam3_decoder in fp32" in m for m in logs)
+    forced = ec.session_options({**record["results"][ec.MIXED]}, 2)
+    assert bundle_session(bundle, "sam3_decoder", forced).precision == "f32"
+    assert bundle_session(bundle, "sam3_vision", forced).precision == "bf16"
+    assert options == ec.session_options(choice, 2) and f"engine {choice['name']}" in logs[-1]

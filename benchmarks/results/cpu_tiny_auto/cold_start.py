@@ -24,15 +24,14 @@ def child(bundle: str, engine: str) -> dict:
     t0 = time.perf_counter()
     from clon.artifacts.bundle import read_bundle
     from clon.runtime.detector import Detector, DetectorConfig
-    from clon.runtime.engine_choice import choose
-    from clon.runtime.sessions import SessionOptions
+    from clon.runtime.engine_choice import choose, session_options
 
     b = read_bundle(bundle)
     t_open = time.perf_counter()
     choice = choose(b, engine, "auto", 2, log=lambda m: None)
     t_gate = time.perf_counter()
     det = Detector.from_bundle(b, DetectorConfig(kept_per_prompt=5),
-                               session_options=SessionOptions(threads=2, engine=choice["engine"], compute=choice["compute"]))
+                               session_options=session_options(choice, 2))
     det.log = lambda m: None
     t_sessions = time.perf_counter()
     rgb = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
