@@ -23,7 +23,7 @@ import numpy as np
 
 from clon.artifacts.bop_results import rle_to_mask
 from clon.errors import ClonError
-from clon.robot.kinematics import fk
+from clon.robot.kinematics import ROLL_AXIS_X_M, UnreachableError, fk
 
 JAW_AXIS = 0  # gripper frame x: the direction the jaws close along (see the module docstring)
 AMBIGUOUS_RATIO = 1.15  # long/short axis length ratio under which a mask gives no preferred yaw
@@ -49,14 +49,18 @@ class AxisEstimate:
         return self.long_m / max(self.short_m, 1e-12)
 
 
+def _wrap(deg: float, period: float) -> float:
+    d = math.fmod(float(deg), period)
+    if d <= -period / 2:
+        d += period
+    elif d > period / 2:
+        d -= period
+    return d
+
+
 def wrap_half_turn(deg: float) -> float:
     """An undirected axis angle -> (-90, 90] degrees (a jaw pair is symmetric under 180 deg)."""
-    d = math.fmod(float(deg), 180.0)
-    if d <= -90.0:
-        d += 180.0
-    elif d > 90.0:
-        d -= 180.0
-    return d
+    return _wrap(deg, 180.0)
 
 
 def principal_axes(points_xy: np.ndarray, ambiguous_ratio: float = AMBIGUOUS_RATIO) -> AxisEstimate:
@@ -178,6 +182,10 @@ class GraspChoice:
     centre_table: tuple[float, float] | None = None  # table point (m) to grasp, when better than the box centre
     gripper_open: float | None = None  # % opening that passes ``width_m`` (``jaw_opening_for``)
     place_turn_deg: float = 0.0  # wrist turn between grasp and place (a target yaw of the placed object)
+    tilt_deg: float = 0.0  # the approach's lean out in the arm's plane (``kinematics.level_jaw_approach``), 0: down
+    jaw_turn: int = 0  # with a tilt: the level jaw axis's side of the arm (``kinematics.level_jaw_axes``)
+    descent_offset: tuple[float, float, float] | None = None  # gripper-frame point on ``centre_table``
+    hold_offset: tuple[float, float, float] | None = None  # gripper-frame point on the object's centre, held
 
 
 # ---- the jaws' opening (so101_new_calib.xml) -----------------------------------------------------
@@ -252,3 +260,169 @@ def narrowest_axis(points_xy: np.ndarray, trim: float = 1.0, step_deg: float = 2
     i = int(np.argmin(hi - lo))
     j = (i + len(a) // 2) % len(a)
     return wrap_half_turn(math.degrees(a[i])), float(hi[i] - lo[i]), float(hi[j] - lo[j])
+
+
+# ---- a container's rim (a mug): one jaw inside the opening, one outside, closing across the wall ------------
+RIM_BAND_M = 0.005  # points this close under the top are the rim
+RIM_PINCH_DEPTH_M = 0.012  # the pads' centre this far under the rim's top (the pads are 14.4 mm tall)
+OPENING_MAX_RATIO = 0.5  # an opening: the rim's inside lies under this fraction of the top
+
+
+@dataclass(frozen=True)
+class Opening:
+    centre: tuple[float, float]  # table m, the rim circle's centre
+    outer_m: float  # the rim's outer radius
+    wall_m: float  # the wall's thickness at the rim
+    top_m: float  # the rim's height above the table
+
+
+def fit_circle(points_xy: np.ndarray) -> tuple[np.ndarray, float]:
+    """(centre, radius) of the least-squares circle through table points (Kasa's algebraic fit)."""
+    p = np.asarray(points_xy, float).reshape(-1, 2)
+    a = np.c_[2.0 * p, np.ones(len(p))]
+    sol = np.linalg.lstsq(a, (p**2).sum(1), rcond=None)[0]
+    return sol[:2], float(math.sqrt(max(sol[2] + sol[:2] @ sol[:2], 0.0)))
+
+
+def find_opening(points: np.ndarray, top_percentile: float = 90.0) -> Opening | None:
+    """The rim of an open container from its visible surface points (table frame, m): the points near the top
+    lie on a thin ring and the inside of the ring is deep (under ``OPENING_MAX_RATIO`` of the top); None for any
+    other shape (a flat top fills its circle, a duck's or a teddy's top is not a ring)."""
+    p = np.asarray(points, float).reshape(-1, 3)
+    if len(p) < 20:
+        return None
+    top = float(np.percentile(p[:, 2], top_percentile))
+    ring = p[p[:, 2] >= top - RIM_BAND_M]
+    if top <= 0.0 or len(ring) < 12:
+        return None
+    c, r = fit_circle(ring[:, :2])
+    d = np.linalg.norm(ring[:, :2] - c, axis=1)
+    inner, outer = (float(v) for v in np.percentile(d, [5.0, 99.0]))
+    inside = p[np.linalg.norm(p[:, :2] - c, axis=1) < 0.6 * r]
+    if r < 0.01 or inner < 0.75 * outer or len(inside) < 5 or np.median(inside[:, 2]) > OPENING_MAX_RATIO * top:
+        return None
+    return Opening((float(c[0]), float(c[1])), outer, max(outer - inner, 0.002), top)
+
+
+def rim_pinch(opening: Opening, axis_xy, points: np.ndarray | None = None,
+              reach_in_m: float = 0.0) -> tuple[tuple[float, float], float, float]:
+    """(rim point table m, closing yaw deg, pads' height m) of a pinch across the wall, at the wall's middle where
+    the wall's normal is level and normal to a vertical plane ``reach_in_m`` inside the point that holds the
+    arm's pan axis (``axis_xy``, table m): a 5-DoF arm keeps its closing axis level only as the normal of its own
+    plane (``kinematics.level_jaw_axes``), its approach then free to tilt in that plane; with ``reach_in_m`` 0 the
+    point where a line from the axis is tangent to the rim. Of the two such points, the one with fewer of
+    ``points`` beyond the rim on its side (away from a handle)."""
+    c = np.asarray(opening.centre, float)
+    d = c - np.asarray(axis_xy, float)
+    dist = float(np.linalg.norm(d))
+    mid = opening.outer_m - opening.wall_m / 2.0
+    if dist <= abs(mid - reach_in_m):
+        raise GraspMaskError(f"the rim's centre is {dist * 1000:.0f} mm from the arm's pan axis: no rim point to pinch")
+    beta = math.acos((mid - reach_in_m) / dist)  # between the inward normal and the axis -> centre line
+
+    def rim_point(side: float) -> np.ndarray:
+        a = math.atan2(d[1], d[0]) + side * beta
+        return c - mid * np.array([math.cos(a), math.sin(a)])
+
+    def beyond(side: float) -> int:
+        if points is None:
+            return 0
+        q = np.asarray(points, float).reshape(-1, 3)[:, :2] - c
+        out = np.linalg.norm(q, axis=1) > opening.outer_m + RIM_BAND_M
+        return int(np.sum(out & (q @ (rim_point(side) - c) > 0.0)))
+
+    p = rim_point(min((1.0, -1.0), key=beyond))
+    yaw = wrap_half_turn(math.degrees(math.atan2(c[1] - p[1], c[0] - p[0])))
+    return (float(p[0]), float(p[1])), yaw, max(opening.top_m - RIM_PINCH_DEPTH_M, 0.005)
+
+
+def wrap_turn(deg: float) -> float:
+    """A directed angle -> (-180, 180] degrees."""
+    return _wrap(deg, 360.0)
+
+
+def jaw_heading_base(q_rad) -> float:
+    """Base-frame heading (deg, directed) of the gripper frame's x axis, from the moving jaw towards the fixed
+    one (the moving pad lies along -x of the fixed one's face), for arm joints in radians."""
+    axis = fk(q_rad)[:3, JAW_AXIS]
+    return math.degrees(math.atan2(axis[1], axis[0]))
+
+
+HEADING_TOL_DEG = 8.0  # a rim pinch's closing axis this far off the wall's normal still closes across the wall
+
+
+def roll_for_jaw_heading(solve, want_base_deg: float, roll_lo_deg: float, roll_hi_deg: float, step_deg: float = 15.0,
+                         tol_deg: float = HEADING_TOL_DEG) -> float:
+    """Wrist roll (deg) whose IK pose ``solve(roll_deg) -> q_rad`` points the jaws' x axis nearest the directed
+    heading ``want_base_deg``: which jaw goes where matters for a rim pinch (the fixed one inside), so unlike
+    ``roll_for_jaw_yaw`` two rolls 180 deg apart are not equivalent. With the approach held (tilted) the pose
+    leaves the roll little freedom, so the calibrated range is scanned for the best pose, then refined;
+    ``GraspMaskError`` when no pose in reach comes within ``tol_deg``."""
+    def miss(roll: float) -> tuple[float, float]:
+        try:
+            return wrap_turn(want_base_deg - jaw_heading_base(solve(roll))), roll
+        except UnreachableError:
+            return 360.0, roll
+
+    best = min((miss(r) for r in np.arange(roll_lo_deg, roll_hi_deg + 1e-9, step_deg)), key=lambda m: abs(m[0]))
+    for _ in range(4):  # +roll turns the jaws counter-clockwise seen from above (roll_for_jaw_yaw)
+        if abs(best[0]) < 0.5 or abs(best[0]) > 180.0:
+            break
+        cand = miss(min(max(best[1] + best[0], roll_lo_deg), roll_hi_deg))
+        if abs(cand[0]) >= abs(best[0]):
+            break
+        best = cand
+    if abs(best[0]) > tol_deg:
+        found = "no pose in reach" if abs(best[0]) > 180.0 else f"the nearest pose {abs(best[0]):.1f} deg off"
+        raise GraspMaskError(f"jaw heading {want_base_deg:.1f} deg (base) within {tol_deg:g} deg: {found} in the "
+                             f"calibrated wrist roll [{roll_lo_deg:.1f}, {roll_hi_deg:.1f}] deg")
+    return float(best[1])
+
+
+RIM_TILT_DEG = 20.0  # the approach leans this far out in the arm's plane: both rim points in reach
+
+
+@dataclass(frozen=True)
+class RimGrasp:
+    point: tuple[float, float]  # table m, the wall's middle where the pads close
+    inward_yaw_deg: float  # table frame, directed: the jaws' x axis, from the moving jaw (outside) to the fixed one
+    height_m: float  # the pads' centre above the table
+    descent_offset: tuple[float, float, float]  # gripper-frame point put on ``point`` on the way down
+    wall_m: float
+
+
+# The fixed jaw goes down this far inside the rim's inner edge: a container's inside narrows under a rounded
+# lip, and a convex-piece collision model of a thin wall fills its inside along chords (V-HACD's pieces of the
+# sample mug reach ~4 mm inside the inner wall).
+RIM_INSIDE_M = 0.007
+
+
+def plan_rim_grasp(opening: Opening, axis_xy, points: np.ndarray | None = None,
+                   inside_m: float = RIM_INSIDE_M) -> RimGrasp:
+    """A pinch across a container's wall (``rim_pinch``) with the fixed jaw inside: on the way down the fixed
+    jaw's face is ``inside_m`` inside the rim's inner edge (as the depth reads it); closing, the moving jaw
+    (outside) presses the wall against it.
+    ``axis_xy``: the arm's pan axis on the table, the wall's normal there normal to the arm's plane."""
+    descent = tuple(float(v) for v in descent_point(opening.wall_m, inside_m))
+    point, _, height = rim_pinch(opening, axis_xy, points, reach_in_m=ROLL_AXIS_X_M - descent[0])
+    c = np.asarray(opening.centre, float)
+    inward = c - np.asarray(point, float)
+    yaw = math.degrees(math.atan2(inward[1], inward[0]))
+    return RimGrasp(point, yaw, height, descent, opening.wall_m)
+
+
+def container_centre(opening: Opening, points: np.ndarray | None) -> tuple[float, float]:
+    """The middle of a container's footprint (table m), its box centre taking in a handle: the rim's centre moved
+    half the handle's reach beyond the rim (the 99.5th percentile of the points beyond it, along their mean
+    direction); the rim's centre when nothing stands out of it."""
+    c = np.asarray(opening.centre, float)
+    if points is None:
+        return float(c[0]), float(c[1])
+    q = np.asarray(points, float).reshape(-1, 3)[:, :2] - c
+    out = q[np.linalg.norm(q, axis=1) > opening.outer_m + RIM_BAND_M]
+    if len(out) < 5:
+        return float(c[0]), float(c[1])
+    d = out.mean(axis=0) / max(float(np.linalg.norm(out.mean(axis=0))), 1e-12)
+    reach = float(np.percentile(out @ d, 99.5)) - opening.outer_m
+    m = c + 0.5 * max(reach, 0.0) * d
+    return float(m[0]), float(m[1])

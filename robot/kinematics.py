@@ -232,3 +232,32 @@ def _ik_result(q: np.ndarray, target: np.ndarray, approach: np.ndarray, tool_off
     perr = float(np.linalg.norm(tool_point(tool, tool_offset) - target))
     aerr = float(math.acos(np.clip(tool[:3, APPROACH_AXIS] @ approach, -1.0, 1.0)))
     return IKResult(q, perr, aerr)
+
+
+PAN_AXIS_XY = SO101_JOINTS[0].origin[:2, 3]  # base frame: where the (vertical) shoulder_pan axis stands
+ROLL_AXIS_X_M = float(np.linalg.inv(GRIPPER_FRAME)[0, 3])  # gripper-frame x of the wrist_roll axis
+
+
+def level_jaw_axes(point, offset_x: float, turn: int) -> tuple[np.ndarray, np.ndarray]:
+    """(jaw heading, outward) unit horizontals (base frame) of a pose holding the gripper frame's x axis level
+    with its point at x = ``offset_x`` on ``point``. shoulder_lift, elbow_flex and wrist_flex turn about parallel
+    horizontal axes, so the wrist roll axis stays in the arm's vertical plane through the pan axis; a level x
+    axis is that plane's normal, which puts the point ``offset_x - ROLL_AXIS_X_M`` beside the plane. ``turn`` +1:
+    the heading is the outward direction turned counter-clockwise seen from above, -1: clockwise."""
+    v = np.asarray(point, float).reshape(-1)[:2] - PAN_AXIS_XY
+    rho, lateral = float(np.hypot(v[0], v[1])), float(offset_x) - ROLL_AXIS_X_M
+    if turn not in (-1, 1) or rho <= abs(lateral):
+        raise UnreachableError(f"no level-jaw pose at {np.round(point, 4).tolist()} m (base frame): turn {turn!r}, "
+                               f"{rho * 1000:.0f} mm from the pan axis, the point {lateral * 1000:.0f} mm beside the roll axis")
+    theta = math.atan2(v[1], v[0]) + turn * (math.acos(lateral / rho) - PI / 2)
+    u = np.array([math.cos(theta), math.sin(theta)])
+    return turn * np.array([-u[1], u[0]]), u
+
+
+def level_jaw_approach(point, offset_x: float, turn: int, tilt_deg: float) -> np.ndarray:
+    """The approach axis (base frame) leaning ``tilt_deg`` out from straight down in the arm's own plane, for the
+    level-jaw pose of ``level_jaw_axes``: the wrist need not fold as far, which lifts the SO-101's reach at a
+    given radius (top-down ~8-9 cm at 0.17-0.26 m; 12-14 cm at 20 deg)."""
+    u = level_jaw_axes(point, offset_x, turn)[1]
+    t = math.radians(tilt_deg)
+    return np.array([math.sin(t) * u[0], math.sin(t) * u[1], -math.cos(t)])

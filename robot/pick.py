@@ -30,17 +30,24 @@ from clon.robot.grasp import (
     descent_point,
     hold_point,
     extent_along,
+    find_opening,
+    container_centre,
     grasp_height_from_points,
     jaw_opening_for,
     mask_grasp_axis,
     mask_points_3d,
     narrowest_axis,
+    plan_rim_grasp,
     record_mask,
+    RIM_INSIDE_M,
+    RIM_TILT_DEG,
+    roll_for_jaw_heading,
     roll_for_jaw_yaw,
     table_yaw_to_base,
 )
 from clon.robot.pose_grasp import PoseGraspError, place_turn_deg, plan_pose_grasp, record_pose
-from clon.robot.kinematics import DOWN, GRASP_POINT, UnreachableError, fk, solve_ik, tool_point
+from clon.robot.kinematics import (DOWN, GRASP_POINT, PAN_AXIS_XY, UnreachableError, fk, level_jaw_approach, solve_ik,
+                                   tool_point)
 from clon.robot.so101 import ARM_JOINTS, ARM_OVERLOAD_PCT, GRIPPER_GRASP_TORQUE_LIMIT, GRIPPER_OVERLOAD_PCT
 from clon.robot.table_calibration import BaseToTable, TableCalibration
 from clon.robot.telemetry import preflight
@@ -57,6 +64,12 @@ def bundle_label(bundle: str, random_weights: bool, source: str = "sam3") -> str
 
 
 PLACE_DROP_M = 0.004  # m the held object is released above its resting height (never pressed into the table)
+# m above its standing height a rim-held object is let go: it hangs turned ~9-14 deg about the pinch (MuJoCo
+# scene, the mug), so its far side, ~80 mm out, then meets the table; lower, the arm would push it over when the
+# jaws open (the arm goes on to its goal once the object no longer holds it up)
+PINCH_RELEASE_M = 0.012
+LIFT_ABOVE_GRASP_M = 0.04  # m the grasp point rises at least: a tall object grasped high is still lifted clear
+LIFT_LOWER_STEP_M = 0.005  # a tilted carry out of reach at that height goes this much lower
 
 
 class NoDetectionError(ClonError):
@@ -97,6 +110,7 @@ _FLOAT_RANGES: dict[str, tuple[float, float, bool]] = {
     "grasp_width": (0.0, 0.2, True),
     "jaw_clearance": (0.0, 0.03, True),
     "place_turn_deg": (-180.0, 180.0, True),
+    "approach_tilt_deg": (0.0, 45.0, True),
     "max_step_deg": (0.0, 30.0, False),
     "max_gripper_step": (0.0, 100.0, False),
     "linear_step": (0.0, 0.1, False),
@@ -117,6 +131,13 @@ class PickConfig:
     grasp_width: float = 0.0  # m, the object across the jaws; 0 = unknown: GRASP_POINT (a 40 mm object) goes on it
     jaw_clearance: float = JAW_CLEARANCE_M  # m between the fixed jaw and the object on the way down
     place_turn_deg: float = 0.0  # wrist roll added between grasp and place: turns the object about the vertical
+    # the approach leans this far out in the arm's plane from the descent to the retreat, the jaw axis held level
+    # on the ``jaw_turn`` side (+1/-1, ``kinematics.level_jaw_axes``), so a held object keeps its attitude;
+    # 0: straight down to the object, the carry's approach only a preference
+    approach_tilt_deg: float = 0.0
+    jaw_turn: int = 0
+    descent_offset: tuple[float, float, float] | None = None  # gripper-frame point on the grasp point (None: width)
+    hold_offset: tuple[float, float, float] | None = None  # gripper-frame point on the held object's centre
     max_step_deg: float = 4.0  # per-goal joint change cap
     max_gripper_step: float = 20.0  # % per goal
     velocity: int = 1500  # Goal_Velocity cap, ticks/s (about 130 deg/s)
@@ -155,6 +176,22 @@ def validate_config(cfg: PickConfig) -> None:
                               f"gripper_overload_pct {cfg.gripper_overload_pct:g} %, or every firm grasp is an overload")
     if len(cfg.home_xyz) != 3 or not all(math.isfinite(float(v)) for v in cfg.home_xyz):
         raise PickConfigError("home_xyz", f"home_xyz = {cfg.home_xyz!r} must be 3 finite numbers (m)")
+    if cfg.jaw_turn not in ((-1, 1) if cfg.approach_tilt_deg > 0 else (-1, 0, 1)) or isinstance(cfg.jaw_turn, bool):
+        raise PickConfigError("jaw_turn", f"jaw_turn = {cfg.jaw_turn!r}: expected -1 or +1 with a tilted approach "
+                              f"(approach_tilt_deg {cfg.approach_tilt_deg:g}), else 0")
+    for name in ("descent_offset", "hold_offset"):
+        v = getattr(cfg, name)
+        if v is not None and not _small_point(v):
+            raise PickConfigError(name, f"{name} = {v!r} must be None or 3 finite numbers within 0.2 m (gripper frame)")
+
+
+def _small_point(v) -> bool:
+    """3 finite numbers (m) within 0.2 m of the gripper frame: a point on or between the jaws."""
+    try:
+        p = np.asarray(v, float).reshape(-1)
+    except (TypeError, ValueError):
+        return False
+    return p.shape == (3,) and bool(np.isfinite(p).all()) and float(np.abs(p).max()) <= 0.2
 
 
 @dataclass
@@ -213,15 +250,15 @@ def _limits_rad(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _ik_deg(xyz, cal: Calibration, yaw_deg: float, seed: np.ndarray | None, what: str, strict: bool,
-            offset: np.ndarray = GRASP_POINT) -> np.ndarray:
-    """IK in degrees. ``strict``: straight top-down (the descent to the object); otherwise the approach is
-    only a preference, because the SO-101 cannot point straight down above ~8 cm (wrist_flex limit)."""
+            offset: np.ndarray = GRASP_POINT, approach: np.ndarray = DOWN) -> np.ndarray:
+    """IK in degrees. ``strict``: along ``approach`` (straight down: the descent to the object); otherwise the
+    approach is only a preference, because the SO-101 cannot point straight down above ~8 cm (wrist_flex limit)."""
     lo, hi = _limits_rad(cal)
     seeds = None if seed is None else np.vstack([np.radians(seed), np.zeros(5)])
     # a weak approach term converges slowly (the offset grasp point couples it to the position): more iterations
     kw = {} if strict else {"approach_weight": 0.002, "approach_tol": math.radians(75.0), "max_iter": 400}
     try:
-        res = solve_ik(xyz, DOWN, math.radians(yaw_deg), lo, hi, seeds=seeds, tool_offset=offset, **kw)
+        res = solve_ik(xyz, approach, math.radians(yaw_deg), lo, hi, seeds=seeds, tool_offset=offset, **kw)
     except UnreachableError as exc:
         raise UnreachableError(f"{what}: {exc}") from None
     return np.degrees(res.q)
@@ -251,7 +288,8 @@ def choose_grasp(rec: dict, target_table, frame_shape, table: TableCalibration, 
                  default_height: float = 0.015, min_open: float = 70.0):
     """Jaw yaw and grasp height for one detection: the flags first, then the mask (and depth), else defaults.
     With depth the mask's points are back-projected: their table xy give the axes, the object's width across
-    the jaws (so the fixed jaw clears it and the gripper opens wide enough) and the point to grasp."""
+    the jaws (so the fixed jaw clears it and the gripper opens wide enough) and the point to grasp; where they
+    show an open container (``grasp.find_opening``) and no flag is given, its rim is pinched (``choose_rim_grasp``)."""
     notes: list[str] = []
     mask = record_mask(rec, frame_shape)
     pts = None
@@ -259,6 +297,9 @@ def choose_grasp(rec: dict, target_table, frame_shape, table: TableCalibration, 
         if k is None:
             raise ClonError("a depth image needs the camera intrinsics (--intrinsics FX FY CX CY)")
         pts = mask_points_3d(depth_m, mask, k, table.homography)
+        rim = find_opening(pts) if yaw_table_deg is None and roll_deg is None and height_m is None else None
+        if rim is not None:
+            return choose_rim_grasp(rim, pts, base, cal, min_open=min_open)
     if height_m is None and pts is not None:
         height_m, top = grasp_height_from_points(pts[:, 2])
         notes.append(f"grasp height {height_m * 1000:.1f} mm from the mask's depth (object top {top * 1000:.1f} mm)")
@@ -282,11 +323,74 @@ def choose_grasp(rec: dict, target_table, frame_shape, table: TableCalibration, 
     return GraspChoice(float(yaw_table_deg), roll, float(height_m), notes, width, centre, opening)
 
 
+RIM_TILTS_DEG = (RIM_TILT_DEG, 25.0, 30.0)  # tried in turn: the least tilt that reaches the pinch and above it
+
+
+def _rim_roll(p: np.ndarray, offset: np.ndarray, heading_deg: float, turn: int, tilt_deg: float, cal: Calibration,
+              above_m: float) -> tuple[float, np.ndarray]:
+    """(wrist roll deg, joints rad) putting the fixed jaw inside at the pinch ``p`` (base m) with the approach
+    tilted ``tilt_deg``; ``UnreachableError`` unless the point ``above_m`` over it is reachable the same way too."""
+    lo, hi = cal.joint_limits_deg("wrist_roll")
+    approach = level_jaw_approach(p, offset[0], turn, tilt_deg)
+
+    def solve(roll: float) -> np.ndarray:
+        return np.radians(_ik_deg(p, cal, roll, None, "rim pinch", True, offset, approach))
+
+    roll = roll_for_jaw_heading(solve, heading_deg, lo, hi)
+    up = p + np.array([0.0, 0.0, above_m])
+    _ik_deg(up, cal, roll, None, "above the rim pinch", True, offset, level_jaw_approach(up, offset[0], turn, tilt_deg))
+    return roll, solve(roll)
+
+
+def _held_offset(q_rad: np.ndarray, centre_base: np.ndarray) -> tuple[float, float, float]:
+    """Gripper-frame point of an object's centre (base m) at the grasp pose ``q_rad``: what the carry puts on the
+    place point. A rim-pinched mug is pressed where it stands (the MuJoCo scene: it does not slide at the close)."""
+    t = fk(q_rad)
+    h = t[:3, :3].T @ (np.asarray(centre_base, float) - t[:3, 3])
+    return float(h[0]), float(h[1]), float(h[2])
+
+
+def choose_rim_grasp(opening, pts: np.ndarray | None, base: BaseToTable, cal: Calibration, tilts_deg=RIM_TILTS_DEG,
+                     min_open: float = 70.0, above_m: float = 0.04) -> GraspChoice:
+    """A pinch across an open container's wall (``grasp.plan_rim_grasp``): the approach tilted out in the arm's
+    plane (top-down, the SO-101 reaches ~8-9 cm at 0.17-0.26 m, under a mug's rim), the least of ``tilts_deg``
+    that reaches the pinch and ``above_m`` over it; the jaw axis level across the wall and the wrist rolled so
+    the fixed jaw goes inside the rim, the moving jaw outside. The carry places the centre of the points'
+    footprint (``grasp.container_centre``, a handle taken in)."""
+    axis = np.linalg.solve(base.matrix(), np.r_[PAN_AXIS_XY, 0.0, 1.0])[:2]  # the pan axis on the table
+    rim = plan_rim_grasp(opening, axis, pts)
+    p = base.table_to_base(rim.point, rim.height_m)
+    a = math.radians(rim.inward_yaw_deg + base.yaw_deg)
+    heading = np.array([math.cos(a), math.sin(a)])
+    outward = p[:2] - PAN_AXIS_XY - (heading @ (p[:2] - PAN_AXIS_XY)) * heading
+    turn = 1 if outward[0] * heading[1] - outward[1] * heading[0] > 0 else -1
+    offset = np.asarray(rim.descent_offset)
+    for i, tilt_deg in enumerate(tilts_deg):
+        try:
+            roll, q = _rim_roll(p, offset, math.degrees(a), turn, tilt_deg, cal, above_m)
+            break
+        except (UnreachableError, GraspMaskError):
+            if i == len(tilts_deg) - 1:
+                raise
+    centre = container_centre(opening, pts)
+    hold = _held_offset(q, base.table_to_base(centre, rim.height_m))
+    gripper = jaw_opening_for(rim.wall_m + RIM_INSIDE_M + JAW_CLEARANCE_M, min_open=min_open)
+    notes = [f"an opening in the mask's depth: rim {opening.outer_m * 2000:.0f} mm across at {opening.top_m * 1000:.0f} "
+             f"mm, wall read as {opening.wall_m * 1000:.0f} mm; rim pinch at table ({rim.point[0]:.4f}, "
+             f"{rim.point[1]:.4f}) m, pads at {rim.height_m * 1000:.0f} mm, fixed jaw inside (heading "
+             f"{rim.inward_yaw_deg:.1f} deg, table), approach tilted {tilt_deg:g} deg out, wrist roll {roll:.1f} deg, "
+             f"gripper open {gripper:g} %; places the footprint's centre table ({centre[0]:.4f}, {centre[1]:.4f}) m"]
+    return GraspChoice(rim.inward_yaw_deg, roll, rim.height_m, notes, rim.wall_m, rim.point, gripper, 0.0, tilt_deg,
+                       turn, rim.descent_offset, hold)
+
+
 def apply_grasp(cfg: PickConfig, grasp: GraspChoice) -> None:
     """A grasp choice into the pick's settings (height, roll, width, opening, place turn), then checked."""
     cfg.grasp_height, cfg.yaw_deg = grasp.height_m, grasp.roll_deg
     cfg.grasp_width = grasp.width_m or 0.0
     cfg.place_turn_deg = grasp.place_turn_deg
+    cfg.approach_tilt_deg, cfg.jaw_turn = grasp.tilt_deg, grasp.jaw_turn
+    cfg.descent_offset, cfg.hold_offset = grasp.descent_offset, grasp.hold_offset
     if grasp.gripper_open is not None:
         cfg.gripper_open = max(cfg.gripper_open, grasp.gripper_open)
     validate_config(cfg)
@@ -305,8 +409,8 @@ def choose_pose_grasp(pose: tuple[np.ndarray, np.ndarray], points_mm: np.ndarray
     g = plan_pose_grasp(pose[0], pose[1], points_mm, cam_R, cam_t)
     opening = jaw_opening_for(g.width_m, min_open=min_open)
     notes = [f"grasp from the {source}: jaw yaw {g.close_yaw_deg:.1f} deg (table) across the narrowest side "
-             f"({g.width_m * 1000:.0f} x {g.length_m * 1000:.0f} mm), height {g.height_m * 1000:.1f} mm (model top "
-             f"{g.top_m * 1000:.1f} mm), gripper open {opening:g} %, at table ({g.centre_table[0]:.4f}, "
+             f"({g.width_m * 1000:.0f} x {g.length_m * 1000:.0f} mm), height {g.height_m * 1000:.1f} mm (top seen from "
+             f"above {g.seen_top_m * 1000:.1f} mm, highest point {g.top_m * 1000:.1f} mm), gripper open {opening:g} %, at table ({g.centre_table[0]:.4f}, "
              f"{g.centre_table[1]:.4f}) m"]
     turn = 0.0
     if target_yaw_deg is not None:
@@ -374,27 +478,54 @@ def _width_and_centre(points_xy: np.ndarray, close_yaw_deg: float) -> tuple[floa
     return width, (float(c[0]), float(c[1]))
 
 
+def _plan_tool_points(cfg: PickConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(descent, hold) gripper-frame points: the grasp's own (``descent_offset``, ``hold_offset``) where it set
+    them, else from ``grasp_width``."""
+    down_pt, hold_pt = _tool_points(cfg.grasp_width, cfg.jaw_clearance)
+    if cfg.descent_offset is not None:
+        down_pt = np.asarray(cfg.descent_offset, float)
+    if cfg.hold_offset is not None:
+        hold_pt = np.asarray(cfg.hold_offset, float)
+    return down_pt, hold_pt
+
+
 def plan_pick(target_table, place_table, base: BaseToTable, cal: Calibration, cfg: PickConfig) -> PickPlan:
     """Waypoints of the whole pick-and-place; raises ``UnreachableError`` naming the unreachable step. With a
     known ``grasp_width`` the descent puts the fixed jaw ``jaw_clearance`` beside the object and the carry
-    puts the held object's centre (against the fixed jaw) on the place point; ``place_turn_deg`` turns it."""
+    puts the held object's centre (against the fixed jaw) on the place point; ``place_turn_deg`` turns it.
+    With ``approach_tilt_deg`` every pose from the descent to the retreat is solved strictly along the tilted
+    approach at the same wrist roll, so a held object keeps its attitude (only turning about the vertical); the
+    carry then goes as high as that reaches, ``LIFT_ABOVE_GRASP_M`` over the grasp or 5 mm less."""
+    z_lift = max(cfg.lift_height, cfg.grasp_height + LIFT_ABOVE_GRASP_M)
+    if cfg.approach_tilt_deg <= 0.0:
+        return _plan_at(target_table, place_table, base, cal, cfg, z_lift)
+    try:
+        return _plan_at(target_table, place_table, base, cal, cfg, z_lift)
+    except UnreachableError:
+        return _plan_at(target_table, place_table, base, cal, cfg, z_lift - LIFT_LOWER_STEP_M)
+
+
+def _plan_at(target_table, place_table, base: BaseToTable, cal: Calibration, cfg: PickConfig, z_lift: float) -> PickPlan:
+    """``plan_pick``'s waypoints with the carry at ``z_lift`` (m above the table)."""
     plan = PickPlan((float(target_table[0]), float(target_table[1])), (float(place_table[0]), float(place_table[1])))
     if cfg.grasp_height < 0 or cfg.place_height < 0:
         raise ClonError("grasp/place height must be >= 0 m above the table")
     wp = plan.waypoints
-    down_pt, hold_pt = _tool_points(cfg.grasp_width, cfg.jaw_clearance)
+    down_pt, hold_pt = _plan_tool_points(cfg)
+    tilted = cfg.approach_tilt_deg > 0.0
     home = np.asarray(cfg.home_xyz, float)
     q = _ik_deg(home, cal, cfg.yaw_deg, None, "home pose", strict=False)
     wp.append(Waypoint("home", q, cfg.gripper_open, home))
 
-    def move(label, xy, z_from, z_to, gripper, strict=False, offset=down_pt, yaw=cfg.yaw_deg):
+    def move(label, xy, z_from, z_to, gripper, strict=tilted, offset=down_pt, yaw=cfg.yaw_deg):
         nonlocal q  # z_from None: one pose at z_to; else straight vertical, one IK solution per linear_step
         n = 1 if z_from is None else max(1, int(math.ceil(abs(z_to - z_from) / cfg.linear_step)))
         for k in range(1, n + 1):
             z = z_to if z_from is None else z_from + (z_to - z_from) * k / n
             p = base.table_to_base(xy, z)
             where = f"{label} at table {np.round(xy, 3).tolist()}" + ("" if z_from is None else f" z={z:.3f} m")
-            q = _ik_deg(p, cal, yaw, q, where, strict, offset)
+            approach = level_jaw_approach(p, offset[0], cfg.jaw_turn, cfg.approach_tilt_deg) if tilted else DOWN
+            q = _ik_deg(p, cal, yaw, q, where, strict, offset, approach)
             wp.append(Waypoint(label, q, gripper, p))
 
     t, pl = plan.target_table, plan.place_table
@@ -402,14 +533,16 @@ def plan_pick(target_table, place_table, base: BaseToTable, cal: Calibration, cf
     turned = cfg.yaw_deg + cfg.place_turn_deg
     # the object hangs from the jaws as it was grasped: release it just above where it stands on the table
     z_place = max(cfg.place_height, cfg.grasp_height + PLACE_DROP_M)
+    if tilted:  # held at one side (a rim) it hangs turned about the pinch, its far side low: open as that lands
+        z_place = cfg.grasp_height + PINCH_RELEASE_M
     move("above target", t, None, z_above, cfg.gripper_open, strict=True)
     move("descend", t, z_above, cfg.grasp_height, cfg.gripper_open, strict=True)
     wp.append(Waypoint("close", q, cfg.gripper_closed, wp[-1].xyz))
-    move("lift", t, cfg.grasp_height, cfg.lift_height, cfg.gripper_closed)
-    move("above place", pl, None, cfg.lift_height, cfg.gripper_closed, offset=hold_pt, yaw=turned)
-    move("lower", pl, cfg.lift_height, z_place, cfg.gripper_closed, offset=hold_pt, yaw=turned)
+    move("lift", t, cfg.grasp_height, z_lift, cfg.gripper_closed)
+    move("above place", pl, None, z_lift, cfg.gripper_closed, offset=hold_pt, yaw=turned)
+    move("lower", pl, z_lift, z_place, cfg.gripper_closed, offset=hold_pt, yaw=turned)
     wp.append(Waypoint("open", q, cfg.gripper_open, wp[-1].xyz))
-    move("retreat", pl, z_place, cfg.lift_height, cfg.gripper_open, offset=hold_pt, yaw=turned)
+    move("retreat", pl, z_place, z_lift, cfg.gripper_open, offset=hold_pt, yaw=turned)
     wp.append(Waypoint("home", wp[0].joints_deg, cfg.gripper_open, home))
     return plan
 
@@ -513,7 +646,8 @@ def execute(
                         "the plan must start at the arm's current pose"
                     )
             bus.sync_write("Goal_Position", goal)
-            _wait_reached(bus, goal, cfg, step_timeout_s, i, n_goals, clock)
+            _wait_reached(bus, goal, cfg, step_timeout_s, i, n_goals, clock,
+                          contact=bool(labels) and labels[i] in CONTACT_PHASES)
             last = dict(goal)
             if on_step is not None:
                 on_step(i, labels[i] if labels else "")
@@ -539,12 +673,27 @@ def execute(
         raise
 
 
+# Setting the held object down: it may have slid down in the jaws on the lift, so it meets the table before the
+# arm reaches the release height. In these phases an arm stopped short of its goal (every joint still for
+# ``CONTACT_STILL_POLLS`` polls, within ``CONTACT_TICKS``) has put the object on the table: the goal
+# counts as reached and the jaws open there (lower until contact) instead of pressing it into the table, where
+# the shoulder and elbow stall on the jaws' grip and the goal is never reached; the arm holds that pose while
+# the jaws open.
+CONTACT_PHASES = ("lower", "open")
+# A joint pressing the object into the table builds load with its error (32 N m/rad of 3.35 N m: the 70 %
+# overload at ~45 ticks): the stop must come well before that, and beyond the 25-tick reach tolerance.
+CONTACT_TICKS = 60  # about 5 deg of a joint: more is a blocked arm, not an object resting on the table
+CONTACT_STILL_POLLS = 10  # polls (two status reads each) without a joint moving more than 2 ticks
+CONTACT_STILL_S = 0.05
+
+
 def _wait_reached(bus, goal: dict[str, int], cfg: PickConfig, timeout_s: float | None, i: int, n: int,
-                  clock: Callable[[], float] = time.monotonic) -> None:
+                  clock: Callable[[], float] = time.monotonic, contact: bool = False) -> None:
     """Poll until every joint is within tolerance; the gripper also counts as done once it stalls
-    (it closes on the object and stops short of its goal)."""
+    (it closes on the object and stops short of its goal); with ``contact`` the arm too (``CONTACT_PHASES``)."""
     deadline = clock() + (timeout_s if timeout_s is not None else 2.0 + 3.0 * 4095 / max(cfg.velocity, 1))
     last_g, last_move = None, clock()
+    still = _Stillness()
     while True:
         check_load(bus.sync_read("Present_Load", list(goal)), cfg, bus, f"step {i + 1}/{n}")
         pos = bus.sync_read("Present_Position", list(goal))
@@ -557,6 +706,8 @@ def _wait_reached(bus, goal: dict[str, int], cfg: PickConfig, timeout_s: float |
             g_done = err["gripper"] <= cfg.tolerance_ticks or now - last_move > 0.15
         if g_done and all(e <= cfg.tolerance_ticks for k, e in err.items() if k != "gripper"):
             return
+        if contact and g_done and still(pos, now) and all(e <= CONTACT_TICKS for k, e in err.items() if k != "gripper"):
+            return
         if now > deadline:
             worst = max(err, key=err.get)
             raise MotionError(
@@ -564,6 +715,24 @@ def _wait_reached(bus, goal: dict[str, int], cfg: PickConfig, timeout_s: float |
                 "(blocked, overloaded, or too slow a velocity cap)"
             )
         time.sleep(0.003)
+
+
+class _Stillness:
+    """Whether the arm joints have not moved (<= 2 ticks a poll) for ``CONTACT_STILL_POLLS`` polls and
+    ``CONTACT_STILL_S``."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, int] | None = None
+        self.polls, self.since = 0, 0.0
+
+    def __call__(self, pos: dict[str, int], now: float) -> bool:
+        arm = {k: v for k, v in pos.items() if k != "gripper"}
+        if self.last is None or any(abs(v - self.last[k]) > 2 for k, v in arm.items()):
+            self.polls, self.since = 0, now
+        else:
+            self.polls += 1
+        self.last = arm
+        return self.polls >= CONTACT_STILL_POLLS and now - self.since >= CONTACT_STILL_S
 
 
 def check_load(load: dict[str, int], cfg: PickConfig, bus, where: str) -> None:
@@ -603,6 +772,7 @@ __all__ = [
     "plan_pick",
     "choose_grasp",
     "choose_pose_grasp",
+    "choose_rim_grasp",
     "pick_grasp",
     "apply_grasp",
     "GRASP_SOURCES",

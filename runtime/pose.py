@@ -17,7 +17,8 @@ Coarse (MegaPose's coarse-then-refine, with CNOS/SAM-6D's template matching as t
   projected box has the detection box's size (the object's diameter gives the first guess);
 * each hypothesis is scored by render-and-compare on the mask (IoU of the splatted model silhouette
   with the mask, both rasterised by one rule on cells no finer than the points' spacing; with depth, times
-  the share of visible model points that agree with the depth).
+  the share of visible model points that agree with the depth and the share of the mask's depth points the
+  posed model explains, the two directions of a symmetric fit).
 
 Refinement: trimmed point-to-plane ICP of the visible model points to the mask's depth with projective
 data association (KinectFusion, Newcombe et al. 2011), scene normals from the depth image, a numba
@@ -51,6 +52,9 @@ ICP_MAX_WINDOW = 4  # px searched around a model point's projection for its near
 FIT_INLIER_REL = 0.02  # fit score: share of visible model points within 2 % of the diameter of the depth
 MAX_GRID_CELLS = 256  # z-buffer half-width (cells): bounds its memory whatever a pose projects to
 MIN_DEPTH_POINTS = 30  # fewer valid depth pixels in the mask: no depth-based pose
+SCENE_POINTS = 256  # the mask's depth points that score how much of the scene a hypothesis explains ...
+EXPLAIN_POINTS = 2048  # ... by the model points within their spacing (``explain_model``) ...
+EXPLAIN_SHORTLIST = 0.75  # ... of the coarse hypotheses scoring this share of the best without it
 
 
 @dataclass
@@ -283,6 +287,88 @@ def _depth_agreement(pc, depth, kk, cell, tol):
     return good / max(nv, 1)
 
 
+def scene_explained(points_cam: np.ndarray, scene_points: np.ndarray, K: np.ndarray, radius_mm: float) -> float:
+    """Share of the mask's depth points [P,3] (camera mm) with a posed model point within ``radius_mm`` (3D):
+    the scene-to-model half of a symmetric fit (ICP's two-way correspondences; VSD's two visibility masks).
+    ``depth_agreement`` counts only model points, so a pose that shows a narrower face than the mask with its
+    top at the observed depth scores as well as the true one; the depth it leaves unexplained counts here.
+    ``radius_mm`` must not be under the model points' spacing (``point_spacing_mm``), or the gaps between
+    them leave the true pose's own surface unexplained."""
+    pc = np.ascontiguousarray(points_cam, np.float64)
+    return _scene_explained(pc, np.ascontiguousarray(scene_points, np.float64), _kk(K), float(radius_mm))
+
+
+@numba.njit(cache=True, nogil=True)
+def _scene_explained(pc, scene, kk, radius):
+    n, m = scene.shape[0], pc.shape[0]
+    if n == 0 or m == 0:
+        return 0.0
+    zs = max(scene[0, 2], 1.0)
+    cell = max(1.0, radius * kk[0] / zs)  # px: a model point within ``radius`` lies in a neighbouring cell
+    su = np.zeros(n, np.int64)
+    sv = np.zeros(n, np.int64)
+    for j in range(n):  # the grid spans the scene points (+1 cell): model points beyond explain nothing
+        z = max(scene[j, 2], 1e-6)
+        su[j] = int(np.floor((scene[j, 0] / z * kk[0] + kk[2]) / cell))
+        sv[j] = int(np.floor((scene[j, 1] / z * kk[1] + kk[3]) / cell))
+    u0, v0 = su.min() - 1, sv.min() - 1
+    wc, hc = min(su.max() - u0 + 2, 2 * MAX_GRID_CELLS), min(sv.max() - v0 + 2, 2 * MAX_GRID_CELLS)
+    key = np.full(m, -1, np.int64)
+    for i in range(m):
+        z = pc[i, 2]
+        if not (z > 1e-6 and np.isfinite(pc[i, 0]) and np.isfinite(pc[i, 1]) and np.isfinite(z)):
+            continue
+        fu, fv = (pc[i, 0] / z * kk[0] + kk[2]) / cell - u0, (pc[i, 1] / z * kk[1] + kk[3]) / cell - v0
+        if 0.0 <= fu < wc and 0.0 <= fv < hc:
+            key[i] = int(fv) * wc + int(fu)
+    start = np.zeros(wc * hc + 1, np.int64)  # counting sort of the model points by cell
+    for i in range(m):
+        if key[i] >= 0:
+            start[key[i] + 1] += 1
+    for k in range(wc * hc):
+        start[k + 1] += start[k]
+    order = np.zeros(start[-1], np.int64)
+    fill = start[:-1].copy()
+    for i in range(m):
+        if key[i] >= 0:
+            order[fill[key[i]]] = i
+            fill[key[i]] += 1
+    r2, good = radius * radius, 0
+    for j in range(n):
+        cu, cv = su[j] - u0, sv[j] - v0
+        hit = False
+        for b in range(max(cv - 1, 0), min(cv + 2, hc)):
+            for a in range(max(cu - 1, 0), min(cu + 2, wc)):
+                k = b * wc + a
+                for q in range(start[k], start[k + 1]):
+                    i = order[q]
+                    d = (pc[i, 0] - scene[j, 0]) ** 2 + (pc[i, 1] - scene[j, 1]) ** 2 + (pc[i, 2] - scene[j, 2]) ** 2
+                    if d <= r2:
+                        hit = True
+                        break
+                if hit:
+                    break
+            if hit:
+                break
+        good += hit
+    return good / n
+
+
+def explain_model(model_points: np.ndarray, diameter: float, n: int = EXPLAIN_POINTS) -> tuple[np.ndarray, float]:
+    """(model points, radius mm) that score ``scene_explained``: at most ``n`` of the model's points, and a
+    radius of their spacing (``FIT_INLIER_REL`` of the diameter at least). Denser than the silhouette's points:
+    the radius is the finest offset the term sees (a jenga block's narrower face leaves 10 mm a side)."""
+    dense = np.ascontiguousarray(model_points[:: max(1, len(model_points) // max(int(n), 1))], np.float64)
+    return dense, max(FIT_INLIER_REL * diameter, point_spacing_mm(dense, diameter))
+
+
+def scene_sample(scene_points: np.ndarray, n: int = SCENE_POINTS) -> np.ndarray:
+    """At most ``n`` of the mask's depth points, evenly strided (they come in image order): the scene side
+    of the fit scores."""
+    p = np.ascontiguousarray(scene_points, np.float64).reshape(-1, 3)
+    return np.ascontiguousarray(p[:: max(1, len(p) // max(int(n), 1))])
+
+
 def in_plane_spins(steps: int = IN_PLANE_STEPS) -> np.ndarray:
     """[steps,3,3] rotations about the optical axis in equal steps."""
     return np.array([rotation_about(np.array([0.0, 0.0, 1.0]), 2 * np.pi * k / steps) for k in range(steps)])
@@ -327,16 +413,18 @@ def coarse_hypotheses(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.nda
     depth = np.ascontiguousarray(depth_mm, np.float64) if use_depth else np.zeros((1, 1))
     scores = _score_hypotheses(pts, np.ascontiguousarray(Rs), np.ascontiguousarray(ts), cells, float(origin[0]),
                                float(origin[1]), float(cell), depth, _kk(K), point_spacing_mm(pts, diameter),
-                               DEPTH_AGREE_REL * diameter, use_depth)
+                               DEPTH_AGREE_REL * diameter, use_depth, scene_sample(scene), *explain_model(model_points, diameter))
     order = np.argsort(-scores, kind="stable")
     src = "coarse" if use_depth else "box"
     return [(float(scores[i]), Rs[i], ts[i], src) for i in order]
 
 
 @numba.njit(cache=True, nogil=True)
-def _score_hypotheses(pts, Rs, ts, cells, ox, oy, cell, depth, kk, spacing_mm, tol, use_depth):
+def _score_hypotheses(pts, Rs, ts, cells, ox, oy, cell, depth, kk, spacing_mm, tol, use_depth, scene, dense, radius):
     """Render-and-compare score of each hypothesis: silhouette IoU with the mask, times (with depth) the share
-    of visible model points that agree with the depth."""
+    of visible model points that agree with the depth and the share of the mask's depth points ``scene`` that
+    the ``dense`` model points explain within ``radius`` (``scene_explained``). That last, the costliest, only
+    for the hypotheses within ``EXPLAIN_SHORTLIST`` of the best; the rest take the least share it gave."""
     out = np.zeros(Rs.shape[0])
     for h in range(Rs.shape[0]):
         pc = _transform(pts, Rs[h], ts[h])
@@ -345,6 +433,17 @@ def _score_hypotheses(pts, Rs, ts, cells, ox, oy, cell, depth, kk, spacing_mm, t
             zcell = max(1.0, 2.0 * spacing_mm * kk[0] / max(ts[h, 2], 1.0))
             s *= _depth_agreement(pc, depth, kk, zcell, tol)
         out[h] = s
+    if use_depth and out.max() > 0:
+        cut, least = EXPLAIN_SHORTLIST * out.max(), 1.0
+        done = out >= cut
+        for h in range(Rs.shape[0]):
+            if done[h]:
+                e = _scene_explained(_transform(dense, Rs[h], ts[h]), scene, kk, radius)
+                out[h] *= e
+                least = min(least, e)
+        for h in range(Rs.shape[0]):
+            if not done[h]:
+                out[h] *= least
     return out
 
 
@@ -654,7 +753,7 @@ def estimate_pose(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.ndarray
                   refine_hypotheses: int = REFINE_HYPOTHESES) -> PoseEstimate | None:
     """The pose of one detection: coarse hypotheses, then (with depth and ``refine``) a few ICP iterations on
     each of the best ``refine_hypotheses`` and ICP to convergence on the one that fits best (depth fit x
-    silhouette IoU, the pose's score). None for an empty mask."""
+    silhouette IoU x the share of the mask's depth it explains, the pose's score). None for an empty mask."""
     if not np.any(mask):
         return None
     hyps = [h for h in coarse_hypotheses(mask, box_xyxy, template_R, template_sims, model_points, diameter, K, depth_mm, top_k)
@@ -668,9 +767,12 @@ def estimate_pose(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.ndarray
     cells, origin, cell = mask_grid(mask, box_xyxy, silhouette_cell_px(sub, diameter, float(np.linalg.norm(t)), K))
     icp_pts = np.ascontiguousarray(model_points[:: max(1, len(model_points) // ICP_POINTS)], np.float64)
     crop = DepthCrop.of(mask, depth_mm, K)
+    scene = scene_sample(mask_depth_points(mask, depth_mm, K, diameter, box_xyxy))
+    dense, radius = explain_model(model_points, diameter)
 
     def rank(R1, t1, fit):  # depth fit alone favours a pose that turns its badly fitting part away: the
-        return fit * silhouette_iou(sub @ R1.T + t1, cells, origin, cell, K)  # silhouette vetoes that
+        explained = scene_explained(dense @ R1.T + t1, scene, K, radius)  # silhouette vetoes that, and the
+        return fit * silhouette_iou(sub @ R1.T + t1, cells, origin, cell, K) * explained  # depth left unexplained
 
     # every hypothesis gets a few iterations; the best of them runs to convergence (multi-hypothesis ICP)
     screened = []

@@ -4,7 +4,9 @@ MuJoCo collides every mesh geom through its convex hull (MuJoCo docs, "Collision
 treated as their convex hulls"), so a concave object needs its collision body split into convex pieces:
 V-HACD (Mamou and Ghorbel 2009, the approximate convex decomposition pybullet ships as ``pybullet.vhacd``)
 splits the very mesh that is rendered, each piece becoming one invisible collision geom. The visual geom is
-that mesh itself (no contacts, no mass), so what the camera and depth see is what the jaws touch.
+that mesh itself (no contacts, no mass), so what the camera and depth see is what the jaws touch. V-HACD's
+pieces are checked against the mesh (``excess_fraction``: how much of them is the mesh's empty space) and a poor
+decomposition, such as a thin wall's pieces filling a mug's inside, is redone on a finer voxel grid.
 
 Mass = density x volume: the mesh's own volume when it is closed (watertight), else the volume of the convex
 pieces, which MuJoCo computes; ``DEFAULT_DENSITY`` is a light plastic or wood (500 kg/m^3) unless stated.
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import itertools
 import os
 import tempfile
 from dataclasses import dataclass
@@ -33,6 +36,13 @@ MAX_DENSITY = 25000.0  # kg/m^3, beyond osmium: a typo
 # per-geom convex collision fast.
 VHACD_RESOLUTION = 50000
 VHACD_MAX_VERTICES = 32
+# A decomposition is poor when more than this fraction of its pieces' volume is empty space of the mesh (a thin
+# wall's quarter-ring pieces fill a mug's inside along chords): V-HACD runs again on a 4x finer voxel grid, whose
+# pieces are kept only when they cut that empty fraction by at least ``VHACD_MIN_GAIN``.
+POOR_EXCESS = 1.0 / 3.0
+VHACD_FINE_RESOLUTION = 200000
+VHACD_MIN_GAIN = 0.2
+EXCESS_SAMPLES = 1000  # points sampled in the pieces: +-1.5 % standard error on the fraction
 MAX_MESH_FACES = 500_000  # a larger mesh slows every render and the decomposition: refused
 UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 
@@ -101,7 +111,7 @@ def _quiet_stdout():
         os.close(saved)
 
 
-def convex_parts(vertices: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
+def convex_parts(vertices: np.ndarray, faces: np.ndarray, resolution: int = VHACD_RESOLUTION) -> list[np.ndarray]:
     """V-HACD's convex pieces of a triangle mesh (m); a convex mesh comes back as one piece."""
     try:
         import pybullet
@@ -113,11 +123,91 @@ def convex_parts(vertices: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
             f.writelines(f"v {x:.7f} {y:.7f} {z:.7f}\n" for x, y, z in vertices)
             f.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces)
         with _quiet_stdout():
-            pybullet.vhacd(src, out, log, resolution=VHACD_RESOLUTION, maxNumVerticesPerCH=VHACD_MAX_VERTICES)
+            pybullet.vhacd(src, out, log, resolution=resolution, maxNumVerticesPerCH=VHACD_MAX_VERTICES)
         parts = parse_obj_parts(Path(out).read_text()) if Path(out).is_file() else []
     if not parts:
         raise ObjectMeshError("V-HACD returned no convex piece (a flat or empty mesh?)")
     return parts
+
+
+def hull_planes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The half-spaces ``n . x <= d`` of a small point set's convex hull (every vertex triple whose plane has all
+    points on one side), with no qhull: V-HACD pieces have at most ``VHACD_MAX_VERTICES`` vertices."""
+    p = np.asarray(points, float)
+    i, j, k = np.array(list(itertools.combinations(range(len(p)), 3))).T
+    n = np.cross(p[j] - p[i], p[k] - p[i])
+    length = np.linalg.norm(n, axis=1)
+    keep = length > 1e-12 * max(float(np.ptp(p, 0).max()), 1e-9) ** 2
+    n, a = n[keep] / length[keep, None], p[i[keep]]
+    d = np.einsum("ij,ij->i", n, a)
+    side = p @ n.T - d  # [points, planes]
+    tol = 1e-7 * max(float(np.ptp(p, 0).max()), 1e-9)
+    below, above = (side <= tol).all(0), (side >= -tol).all(0)
+    return np.concatenate([n[below], -n[above]]), np.concatenate([d[below], -d[above]])
+
+
+def inside_pieces(points: np.ndarray, parts) -> np.ndarray:
+    """Which points lie in some piece's convex hull (what MuJoCo collides)."""
+    q = np.asarray(points, float)
+    inside = np.zeros(len(q), bool)
+    for part in parts:
+        n, d = hull_planes(part)
+        inside |= (q @ n.T <= d + 1e-9).all(1)
+    return inside
+
+
+def inside_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, closed: bool) -> np.ndarray:
+    """Which points lie inside the mesh: crossings of a +z ray (odd = inside) when it is closed, else the
+    generalised winding number >= 1/2 (Jacobson et al. 2013, robust to holes), per point to bound memory."""
+    tri = np.asarray(vertices, float)[np.asarray(faces)]
+    out = np.zeros(len(points), bool)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    den = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    lo, hi = tri[:, :, :2].min(1), tri[:, :, :2].max(1)
+    for i, p in enumerate(np.asarray(points, float)):
+        if not closed:
+            r = tri - p
+            la, lb, lc = np.linalg.norm(r, axis=2).T
+            a, b, c = r[:, 0], r[:, 1], r[:, 2]
+            det = np.einsum("ij,ij->i", a, np.cross(b, c))
+            dot = la * lb * lc + (a * b).sum(1) * lc + (b * c).sum(1) * la + (c * a).sum(1) * lb
+            out[i] = abs(np.arctan2(det, dot).sum()) / (2 * np.pi) >= 0.5
+            continue
+        m = (np.abs(den) > 1e-18) & np.all(lo <= p[:2], 1) & np.all(hi >= p[:2], 1)
+        d = p[:2] - tri[m, 0, :2]
+        u = (d[:, 0] * e2[m, 1] - d[:, 1] * e2[m, 0]) / den[m]
+        w = (e1[m, 0] * d[:, 1] - e1[m, 1] * d[:, 0]) / den[m]
+        z = tri[m, 0, 2] + u * e1[m, 2] + w * e2[m, 2]
+        out[i] = int(np.sum((u >= 0) & (w >= 0) & (u + w <= 1) & (z > p[2]))) % 2 == 1
+    return out
+
+
+def excess_fraction(parts, vertices: np.ndarray, faces: np.ndarray, closed: bool,
+                    n: int = EXCESS_SAMPLES, seed: int = 0) -> float:
+    """The decomposition's infidelity: the fraction of points drawn uniformly in the pieces' hulls that lie
+    outside the mesh (0 = the pieces are the mesh; a convex piece over a concavity leaves empty space solid)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = vertices.min(0), vertices.max(0)
+    drawn: list[np.ndarray] = []
+    for _ in range(200):  # bounded: the pieces fill at least ~1/40 of their box
+        q = rng.uniform(lo, hi, (20000, 3))
+        drawn.append(q[inside_pieces(q, parts)])
+        if sum(len(x) for x in drawn) >= n:
+            break
+    q = np.concatenate(drawn)[:n]
+    return float(np.mean(~inside_mesh(q, vertices, faces, closed))) if len(q) else 1.0
+
+
+def faithful_parts(vertices: np.ndarray, faces: np.ndarray, closed: bool) -> list[np.ndarray]:
+    """V-HACD's pieces, decomposed again on a finer grid where they are poor (``POOR_EXCESS``) and the finer
+    pieces are clearly better (``VHACD_MIN_GAIN``): a faithful decomposition is kept as it is."""
+    parts = convex_parts(vertices, faces)
+    coarse = excess_fraction(parts, vertices, faces, closed)
+    if coarse <= POOR_EXCESS:
+        return parts
+    fine_parts = convex_parts(vertices, faces, VHACD_FINE_RESOLUTION)
+    fine = excess_fraction(fine_parts, vertices, faces, closed)
+    return fine_parts if fine <= (1.0 - VHACD_MIN_GAIN) * coarse else parts
 
 
 def _mean_rgba(mesh, default) -> tuple[float, float, float, float]:
@@ -165,7 +255,7 @@ def load_mesh_body(name: str, path: str | Path, scale: float, up: str = "+z",
                               "per side (BOP models are in mm: scale 0.001)")
     faces = np.asarray(mesh.faces, np.int64)
     volume = abs(float(mesh.volume)) * scale**3 if mesh.is_watertight else None
-    body = MeshBody(name, v, faces, tuple(convex_parts(v, faces)), _mean_rgba(mesh, rgba), volume)
+    body = MeshBody(name, v, faces, tuple(faithful_parts(v, faces, volume is not None)), _mean_rgba(mesh, rgba), volume)
     _CACHE[key] = body
     return body
 
@@ -207,4 +297,5 @@ def set_meshes(set_dir: str | Path) -> dict[str, Path]:
 
 
 __all__ = ["MeshBody", "ObjectMeshError", "DEFAULT_DENSITY", "MAX_DENSITY", "UP_AXES", "load_mesh_body", "set_meshes",
-           "convex_parts", "parse_obj_parts", "up_rotation"]
+           "convex_parts", "parse_obj_parts", "up_rotation",
+           "hull_planes", "inside_pieces", "inside_mesh", "excess_fraction", "faithful_parts"]

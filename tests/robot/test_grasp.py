@@ -170,3 +170,93 @@ def test_grasp_yaw_and_raw_yaw_flags_exclude_each_other(capsys):
     rc = main(["robot", "pick", "--sim", "--object", "box", "--place", "0.3", "0.1", "--dry-run",
                "--grasp-yaw", "10", "--yaw", "5"])
     assert rc == 2 and "exclude each other" in capsys.readouterr().err
+
+
+def _mug_points(centre=(0.20, 0.15), r_out=0.041, wall=0.002, height=0.10, handle=(1.0, 0.0), n=3000, seed=0):
+    """What a camera above sees of a mug (table m): the rim ring, the inside bottom, the outer wall's top band,
+    and a handle sticking 40 mm out along ``handle``."""
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0, 2 * np.pi, n)
+    ring_r = rng.uniform(r_out - wall, r_out, n)
+    rim = np.c_[ring_r * np.cos(a), ring_r * np.sin(a), np.full(n, height)]
+    rr = np.sqrt(rng.uniform(0, (r_out - wall) ** 2, n))
+    bottom = np.c_[rr * np.cos(a), rr * np.sin(a), np.full(n, 0.008)]
+    h = np.asarray(handle, float) / np.linalg.norm(handle)
+    s = rng.uniform(r_out, r_out + 0.04, 200)
+    handle_pts = np.c_[s * h[0], s * h[1], rng.uniform(0.02, 0.08, 200)]
+    return np.vstack([rim, bottom, handle_pts]) + np.r_[centre, 0.0]
+
+
+def test_a_mug_is_found_as_an_opening_and_a_flat_top_is_not():
+    from clon.robot.grasp import find_opening
+
+    o = find_opening(_mug_points())
+    assert o is not None and o.centre == pytest.approx((0.20, 0.15), abs=1e-3)
+    assert o.outer_m == pytest.approx(0.041, abs=1e-3) and o.top_m == pytest.approx(0.10, abs=1e-3)
+    assert o.wall_m == pytest.approx(0.002, abs=1e-3)
+    rng = np.random.default_rng(1)
+    block = np.c_[rng.uniform(0.18, 0.23, 3000), rng.uniform(0.14, 0.16, 3000), np.full(3000, 0.03)]
+    assert find_opening(block) is None  # a jenga block's flat top fills its circle
+    cup_full = _mug_points()
+    cup_full[:, 2] = np.maximum(cup_full[:, 2], 0.09)  # no deep inside: a cylinder, not a container
+    assert find_opening(cup_full) is None
+
+
+@pytest.mark.parametrize("handle, side", [((1.0, 0.0), -1.0), ((-1.0, 0.0), 1.0)])
+def test_the_rim_is_pinched_where_the_line_from_the_axis_is_tangent_away_from_the_handle(handle, side):
+    from clon.robot.grasp import find_opening, rim_pinch
+
+    pts = _mug_points(handle=handle)
+    axis = np.array([0.20, -0.10])  # the arm's pan axis straight "below" the mug in the table frame
+    opening = find_opening(pts)
+    point, yaw, height = rim_pinch(opening, axis, pts)
+    p, c = np.asarray(point), np.asarray(opening.centre)
+    assert np.linalg.norm(p - c) == pytest.approx(opening.outer_m - opening.wall_m / 2, abs=1e-6)  # mid-wall
+    assert abs((p - axis) @ (c - p)) < 1e-9  # the line from the axis is tangent there: the wall normal is level
+    assert np.sign(p[0] - c[0]) == side  # on the side without the handle
+    assert abs(wrap_half_turn(yaw - math.degrees(math.atan2(*(c - p)[::-1])))) < 1e-6  # closing across the wall
+    assert height == pytest.approx(0.10 - 0.012, abs=1e-3)
+    # a point beside the roll axis: the wall's normal is normal to a plane through the axis that far inside
+    q = np.asarray(rim_pinch(opening, axis, pts, reach_in_m=0.0175)[0])
+    n = (c - q) / np.linalg.norm(c - q)
+    assert abs((q + 0.0175 * n - axis) @ n) < 1e-9 and np.sign(q[0] - c[0]) == side
+
+
+def test_a_rim_grasp_puts_the_fixed_jaw_inside():
+    from clon.robot.grasp import FIXED_JAW_FACE_M, RIM_INSIDE_M, find_opening, plan_rim_grasp
+
+    pts = _mug_points(handle=(1.0, 0.0))
+    opening = find_opening(pts)
+    g = plan_rim_grasp(opening, (0.20, -0.10), pts)
+    c, p = np.asarray(opening.centre), np.asarray(g.point)
+    a = math.radians(g.inward_yaw_deg)
+    inward = np.array([math.cos(a), math.sin(a)])
+    assert inward @ (c - p) == pytest.approx(np.linalg.norm(c - p))  # the gripper's x points at the centre
+    # the gripper frame's descent point is on the rim point: the fixed jaw's face lies along +x of it
+    face = p + inward * (-FIXED_JAW_FACE_M - g.descent_offset[0])
+    inner = opening.outer_m - opening.wall_m
+    assert np.linalg.norm(face - c) == pytest.approx(inner - RIM_INSIDE_M, abs=1e-6)
+    assert g.height_m == pytest.approx(opening.top_m - 0.012)
+
+
+def test_the_jaw_heading_roll_is_directed_and_refuses_what_it_cannot_reach():
+    from clon.robot.grasp import jaw_heading_base, roll_for_jaw_heading, wrap_turn
+
+    def solve(roll_deg):  # straight down over the base's x axis: the roll turns the jaws about the vertical
+        return solve_ik([0.2, 0.0, 0.05], DOWN, math.radians(roll_deg)).q
+
+    for want in (60.0, -120.0):  # 180 deg apart: the same undirected yaw, two different rolls
+        roll = roll_for_jaw_heading(solve, want, -157.0, 162.0)
+        assert abs(wrap_turn(jaw_heading_base(solve(roll)) - want)) < 1.0
+    with pytest.raises(GraspMaskError, match="wrist roll"):
+        roll_for_jaw_heading(solve, 60.0, -10.0, 10.0)  # the roll range left cannot turn the jaws there
+
+
+def test_the_container_centre_takes_in_the_handle():
+    from clon.robot.grasp import container_centre, find_opening
+
+    pts = _mug_points(centre=(0.20, 0.15), handle=(0.0, 1.0))  # handle 40 mm out along +y
+    c = container_centre(find_opening(pts), pts)
+    assert c[0] == pytest.approx(0.20, abs=1e-3) and c[1] == pytest.approx(0.15 + 0.02, abs=1.5e-3)
+    no_handle = _mug_points()[:-200]
+    assert container_centre(find_opening(no_handle), no_handle) == pytest.approx((0.20, 0.15), abs=1e-3)

@@ -67,3 +67,23 @@ def test_calibration_limits_are_respected():
 def test_unreachable_targets_raise_never_clip(p):
     with pytest.raises(UnreachableError, match="not reachable.*misses by"):
         solve_ik(p)
+
+
+@pytest.mark.parametrize("turn", [1, -1])
+def test_a_level_jaw_pose_exists_where_level_jaw_axes_says(turn):
+    """The tilted approach in the arm's plane, with the roll at the level side, is reached strictly (3 deg) with
+    the gripper frame's x axis level along the predicted heading; the wrong side's heading is not."""
+    from clon.robot.kinematics import level_jaw_approach, level_jaw_axes
+
+    point, offset = np.array([0.20, 0.08, 0.10]), np.array([-0.0254, 0.0, -0.0009])
+    heading, outward = level_jaw_axes(point, offset[0], turn)
+    assert abs(heading @ outward) < 1e-12 and outward @ point[:2] > 0
+    approach = level_jaw_approach(point, offset[0], turn, 20.0)
+    assert math.degrees(math.acos(-approach[2])) == pytest.approx(20.0)
+    res = solve_ik(point, approach, math.radians(-90.0 * turn), tool_offset=offset)  # turn +1: the level side is roll -90 deg
+    x = fk(res.q)[:3, 0]
+    assert abs(x[2]) < 0.06 and x[:2] @ heading > 0.995  # level, along the heading (within ~5 deg)
+    other = level_jaw_axes(point, offset[0], -turn)[0]
+    assert x[:2] @ other < 0.9  # the other side's heading is a different pose
+    with pytest.raises(UnreachableError, match="level-jaw"):
+        level_jaw_axes([0.045, 0.0, 0.1], offset[0], turn)  # on the pan axis: no plane through it fits

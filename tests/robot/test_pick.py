@@ -251,3 +251,103 @@ def test_motion_timeouts_count_the_arms_clock_not_the_wall_clock():
     with pytest.raises(MotionError):  # paused for 150 reads (~0.5 s of wall time) under a 1 ms timeout
         _wait_reached(arm, goal, PickConfig(), 0.001, 0, 1, clock=lambda: next(times))
     assert arm.polls >= 148
+
+
+class _StoppedArm:
+    """A bus whose arm has stopped ``short`` ticks before every goal (the held object already on the table)."""
+
+    def __init__(self, goal: dict[str, int], short: int) -> None:
+        self.pos = {k: v - (short if k != "gripper" else 0) for k, v in goal.items()}
+
+    def sync_read(self, register, names):
+        return {n: 0 for n in names} if register == "Present_Load" else {n: self.pos[n] for n in names}
+
+
+@pytest.mark.parametrize("short, contact, reached", [(30, True, True), (30, False, False), (90, True, False)])
+def test_lowering_stops_where_the_object_meets_the_table(short, contact, reached):
+    """Setting an object down that slid in the jaws: an arm stopped 30 ticks short counts as there (the jaws open
+    on the table instead of pressing the object into it); out of the lower phase, or 90 ticks short (a blocked
+    arm), it is a motion timeout."""
+    from clon.robot.pick import MotionError, _wait_reached
+
+    goal = {n: 2048 for n in (*ARM_JOINTS, "gripper")}
+    wait = lambda: _wait_reached(_StoppedArm(goal, short), goal, FAST, 0.6, 0, 1, contact=contact)  # noqa: E731
+    if reached:
+        wait()
+    else:
+        with pytest.raises(MotionError, match="ticks from its goal"):
+            wait()
+
+
+def _mug_rim_grasp(centre=(0.20, 0.16)):
+    from clon.robot.grasp import Opening
+    from clon.robot.pick import choose_rim_grasp
+
+    opening = Opening(centre, 0.041, 0.008, 0.100)
+    return opening, choose_rim_grasp(opening, None, SIM_BASE, CAL)
+
+
+def _axes(joints_deg):
+    from clon.robot.kinematics import fk
+
+    return fk(np.radians(joints_deg))
+
+
+def test_a_rim_grasp_plans_a_tilted_pick_that_keeps_the_mug_upright_and_places_its_centre():
+    from clon.robot.grasp import FIXED_JAW_FACE_M, JAW_GAP_M
+    from clon.robot.kinematics import tool_point
+    from clon.robot.pick import apply_grasp
+
+    opening, g = _mug_rim_grasp()
+    assert g.tilt_deg >= 20.0 and g.jaw_turn in (-1, 1)
+    cfg = PickConfig()
+    apply_grasp(cfg, g)
+    plan = plan_pick(g.centre_table, (0.30, 0.10), SIM_BASE, CAL, cfg)
+    close = next(w for w in plan.waypoints if w.label == "close")
+    t = _axes(close.joints_deg)
+    face = tool_point(t, np.array([-FIXED_JAW_FACE_M, 0.0, -0.0009]))
+    centre = SIM_BASE.table_to_base(opening.centre, face[2])
+    assert np.linalg.norm((face - centre)[:2]) < opening.outer_m - opening.wall_m  # the fixed jaw inside the rim
+    moving = face - t[:3, 0] * dict(JAW_GAP_M)[cfg.gripper_open]
+    assert np.linalg.norm((moving - centre)[:2]) > opening.outer_m  # the moving one outside
+    up_in_gripper = t[:3, :3].T @ np.array([0.0, 0.0, 1.0])  # the mug's axis, held
+    carried = [w for w in plan.waypoints if w.label in ("descend", "lift", "above place", "lower", "retreat")]
+    for w in carried:
+        r = _axes(w.joints_deg)[:3, :3]
+        assert abs(r[2, 0]) < 0.06  # the jaw axis level
+        assert math.degrees(math.acos(min(1.0, (r @ up_in_gripper)[2]))) < 4.0  # the mug stays upright
+    last_lower = [w for w in plan.waypoints if w.label == "lower"][-1]
+    held = tool_point(_axes(last_lower.joints_deg), np.asarray(cfg.hold_offset))
+    assert np.linalg.norm(held[:2] - SIM_BASE.table_to_base((0.30, 0.10))[:2]) < 1e-3  # the MUG's centre placed
+    lift = [w for w in plan.waypoints if w.label == "lift"][-1]
+    assert lift.xyz[2] - close.xyz[2] >= 0.04 - 1e-9  # a mug grasped at its rim is still lifted clear
+
+
+def test_the_mask_grasp_pinches_a_rim_only_where_the_depth_shows_an_opening(monkeypatch):
+    import clon.robot.pick as pick
+
+    table = calibrate_table(render_scene((0.2, 0.16)).image_bgr, DEFAULT_LAYOUT)
+    rec = {"name": "mug", "score": 1.0, "mask": np.ones((4, 4), bool)}
+    rng = np.random.default_rng(0)
+    a, r = rng.uniform(0, 2 * np.pi, 3000), rng.uniform(0.039, 0.041, 3000)
+    rim = np.c_[0.20 + r * np.cos(a), 0.16 + r * np.sin(a), np.full(3000, 0.10)]  # a mug seen from above: its rim
+    inside = np.c_[0.20 + 0.6 * r * np.cos(a), 0.16 + 0.6 * r * np.sin(a), np.full(3000, 0.008)]  # and its bottom
+    block = np.c_[rng.uniform(0.18, 0.22, 2000), rng.uniform(0.15, 0.17, 2000), np.full(2000, 0.03)]
+    for pts, tilted in ((np.vstack([rim, inside]), True), (block, False)):
+        monkeypatch.setattr(pick, "mask_points_3d", lambda *a, p=pts: p)
+        g = pick.choose_grasp(rec, (0.2, 0.16), (4, 4), table, SIM_BASE, CAL, depth_m=np.ones((4, 4)), k=np.eye(3))
+        assert (g.tilt_deg > 0) == tilted and (g.hold_offset is not None) == tilted
+        if not tilted:
+            assert g.height_m == pytest.approx(0.015) and g.width_m == pytest.approx(0.02, abs=2e-3)
+
+
+def test_a_tilted_approach_needs_its_jaw_side_and_offsets_are_points():
+    from clon.robot.pick import PickConfigError
+
+    with pytest.raises(PickConfigError, match="jaw_turn"):
+        PickConfig(approach_tilt_deg=20.0)
+    with pytest.raises(PickConfigError, match="hold_offset"):
+        PickConfig(hold_offset=(0.0, 0.5, 0.0))
+    with pytest.raises(PickConfigError, match="approach_tilt_deg"):
+        PickConfig(approach_tilt_deg=60.0, jaw_turn=1)
+    assert PickConfig(approach_tilt_deg=20.0, jaw_turn=-1, descent_offset=(-0.02, 0.0, 0.0)).jaw_turn == -1

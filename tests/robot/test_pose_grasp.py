@@ -156,3 +156,86 @@ def test_auto_falls_back_to_the_mask_when_the_pose_grasp_refuses_the_pose(monkey
     assert choice.height_m == pytest.approx(0.02)
     with pytest.raises(PoseGraspError, match="pose below the table"):
         pick.pick_grasp("pose", *args, k=np.eye(3), roll_deg=0.0, height_m=0.02)
+
+
+def _slab_surface(n: int, half=(20.0, 50.0, 15.0), seed: int = 0) -> np.ndarray:
+    """``n`` points spread over the six faces of a box (mm), as model points sample a surface."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-1.0, 1.0, (n, 3)) * np.asarray(half)
+    axis = rng.integers(0, 3, n)
+    p[np.arange(n), axis] = np.sign(rng.uniform(-1, 1, n)) * np.asarray(half)[axis]
+    return p
+
+
+def test_the_grasp_height_follows_the_top_the_camera_sees_not_a_spike():
+    """A teddy's raised head is a few cells of its footprint: half its highest point (``top_percentile`` 100)
+    grasps high, the 90th percentile of the top view (the default) at half the top the camera sees."""
+    from clon.robot.pose_grasp import top_view_heights
+
+    slab = _slab_surface(4000)
+    spike = np.c_[np.zeros(40), np.full(40, 45.0), np.linspace(15.0, 45.0, 40)]  # a 3 cm post on one end
+    R, t = pose_on_table(0.0)
+    g = plan_pose_grasp(R, t, np.vstack([slab, spike]), CAM_R, CAM_T)
+    assert plan_pose_grasp(R, t, np.vstack([slab, spike]), CAM_R, CAM_T, top_percentile=100.0).height_m == pytest.approx(0.030, abs=1e-3)
+    assert g.top_m == pytest.approx(0.060, abs=1e-3)  # the post's tip
+    assert g.seen_top_m == pytest.approx(0.030, abs=1e-3)  # the slab's top face
+    assert g.height_m == pytest.approx(0.015, abs=1e-3)
+    # over 1 mm cells most cells hold only side or bottom points: their highest is not the top face
+    table_pts = np.c_[slab[:, :2] / 1000.0, (slab[:, 2] + 15.0) / 1000.0]
+    assert np.mean(top_view_heights(table_pts, 0.001) > 0.0295) < 0.7
+    assert np.mean(top_view_heights(table_pts) > 0.0295) > 0.85  # the rest: cells on the outline (side points)
+
+
+def test_the_fixed_jaw_clears_a_sliver_sticking_out_of_the_body():
+    """A paw tip sticking 8 mm out of a 40 mm body: the width and the jaws' middle take it in, so the fixed jaw
+    comes down beside it and not on it."""
+    slab = _slab_surface(6000)
+    paw = np.c_[np.linspace(20.0, 28.0, 30), np.zeros(30), np.zeros(30)]
+    R, t = pose_on_table(0.0)
+    g = plan_pose_grasp(R, t, np.vstack([slab, paw]), CAM_R, CAM_T)
+    assert g.width_m == pytest.approx(0.048, abs=1.5e-3)
+    assert g.centre_table[0] == pytest.approx(0.254, abs=1.5e-3)
+
+
+def test_the_camera_sees_the_faces_turned_to_it_one_point_per_ray_cell():
+    """A box seen obliquely (camera over +y of it): the seen points are on its top and its +y side, none on the
+    faces turned away, and a part sampled 20 times more finely gets no more of them than its area."""
+    from clon.robot.pose_grasp import visible_from_camera
+
+    half = np.array([20.0, 50.0, 15.0])
+    slab = _slab_surface(6000)
+    crowd = _slab_surface(20000)
+    crowd = crowd[crowd[:, 1] > 30.0]  # the +y end, sampled again much more finely
+    pts = np.vstack([slab, crowd])
+    tilt = math.radians(35.0)  # the camera's optical axis turned about table x, looking at the box from +y
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(tilt), -math.sin(tilt)], [0.0, math.sin(tilt), math.cos(tilt)]])
+    R = rx @ np.diag([1.0, -1.0, -1.0])  # model = table axes, seen straight down (OpenCV axes), then tilted
+    t = np.array([0.0, 0.0, 600.0])
+    seen = pts[visible_from_camera(R, t, pts)]
+    cam = -R.T @ t  # the camera centre in the model frame
+    on_face = np.isclose(np.abs(seen), half, atol=1e-6)  # which faces each seen point lies on
+    facing = ((on_face * np.sign(seen)) * np.sign(cam)).max(axis=1) > 0  # on a face whose normal points at it
+    grazing = on_face[:, 0]  # the +-x faces lie along the line of sight (the camera is over x = 0)
+    assert cam[2] > 0 and cam[1] > 0 and len(seen) > 100
+    assert np.mean(facing | grazing) > 0.95  # the rest: cells the 6000 samples left without a front point
+    assert np.mean(seen[:, 2] > 14.999) > 0.5 and np.mean(np.isclose(seen[:, 1] * np.sign(cam[1]), 50.0)) > 0.05
+    # the crowded end: its share of the seen points is what it has without the extra samples, not theirs (> 60 %)
+    alone = slab[visible_from_camera(R, t, slab)]
+    assert np.mean(pts[:, 1] > 30.0) > 0.6
+    assert np.mean(seen[:, 1] > 30.0) == pytest.approx(np.mean(alone[:, 1] > 30.0), abs=0.06)
+
+
+def test_along_the_jaws_the_grasp_goes_to_the_median_of_what_the_camera_sees():
+    """A tall block and a flat plate joined along the jaws, their surfaces sampled as sparsely as a model's
+    points (~0.3 per mm^2): the tall block's sides and underside carry most samples, but seen from above each
+    part counts by its area, so the grasp point along the jaws is the seen top's median (the mask grasp takes
+    it from the depth image), not the samples'."""
+    from clon.robot import pose_grasp
+
+    tall = _slab_surface(2800, half=(20.0, 25.0, 15.0)) + [0.0, -25.0, 0.0]  # y -50..0, 30 mm tall
+    plate = _slab_surface(720, half=(20.0, 15.0, 1.0), seed=1) + [0.0, 15.0, -14.0]  # y 0..30, 2 mm on the table
+    R, t = pose_on_table(0.0)
+    g = pose_grasp.plan_pose_grasp(R, t, np.vstack([tall, plate]), CAM_R, CAM_T)
+    # seen from above: 50 mm of block top and 30 mm of plate, the median at model y = -10 mm (table 0.090)
+    assert g.close_yaw_deg == pytest.approx(0.0, abs=1.01)
+    assert g.centre_table[1] == pytest.approx(0.090, abs=2.5e-3)

@@ -176,3 +176,23 @@ def test_a_flat_block_is_estimated_lying_flat_at_its_true_depth(yaw_deg):
     assert est.source == "refined"
     assert np.argmax(np.abs(est.R.T @ [0.0, 0.0, 1.0])) == 2  # the 30 mm axis along the view
     assert abs(est.t_mm[2] - FLAT_T[2]) < 2.0 and np.linalg.norm(est.t_mm - FLAT_T) < 6.0
+
+
+def test_the_scene_points_a_narrower_face_leaves_unexplained_count_against_it():
+    """The block stood on its side with its top at the observed top's depth: nearly all its visible points
+    agree with the depth (the model-to-scene term cannot tell it from the true pose), but the mask's depth
+    points beside it stay unexplained; the true pose explains nearly all of them."""
+    R, depth, mask, box = flat_scene(40.0)
+    scene_pts = pose.scene_sample(pose.mask_depth_points(mask, depth, K, FLAT_DIAMETER, box))
+    dense, radius = pose.explain_model(FLAT_MODEL, FLAT_DIAMETER)
+    sub = np.ascontiguousarray(FLAT_MODEL[:: len(FLAT_MODEL) // pose.COARSE_POINTS])
+    cell = pose.point_spacing_px(sub, FLAT_DIAMETER, FLAT_T[2], K)
+    on_side = R @ rot([1, 0, 0], 90)
+    side = sub @ on_side.T + FLAT_T + [0, 0, 10.0]
+    assert len(scene_pts) <= pose.SCENE_POINTS + 16
+    assert radius == pytest.approx(pose.point_spacing_mm(dense, FLAT_DIAMETER))
+    assert pose.depth_agreement(side, depth, K, cell, pose.DEPTH_AGREE_REL * FLAT_DIAMETER) > 0.9  # its top on the top
+    assert pose.scene_explained(dense @ R.T + FLAT_T, scene_pts, K, radius) > 0.97
+    assert pose.scene_explained(dense @ on_side.T + FLAT_T + [0, 0, 10.0], scene_pts, K, radius) < 0.8
+    assert pose.scene_explained(dense @ R.T + FLAT_T + [0, 0, 2 * radius], scene_pts, K, radius) < 0.05  # too deep
+    assert pose.scene_explained(dense @ R.T + FLAT_T, np.zeros((0, 3)), K, radius) == 0.0

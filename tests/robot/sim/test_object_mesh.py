@@ -56,3 +56,50 @@ def test_a_mesh_in_the_wrong_units_is_refused(object_set):
 
     with pytest.raises(ObjectMeshError, match="expected 1 mm .. 1 m per side"):
         load_mesh_body("brick", object_set / "models" / "obj_000001.ply", 1.0)  # mm read as m
+
+
+def test_hull_planes_hold_a_cubes_inside_and_leave_its_outside():
+    from clon.robot.sim.object_mesh import inside_pieces
+
+    cube = np.array([[x, y, z] for x in (0.0, 0.01) for y in (0.0, 0.01) for z in (0.0, 0.01)])
+    q = np.array([[0.005, 0.005, 0.005], [0.0099, 0.0001, 0.005], [0.0101, 0.005, 0.005], [0.005, -0.001, 0.005]])
+    assert inside_pieces(q, [cube]).tolist() == [True, True, False, False]
+
+
+def _ply(path):
+    import trimesh
+
+    mesh = trimesh.load(str(path), process=False)
+    return np.asarray(mesh.vertices, float) * 0.001, np.asarray(mesh.faces)
+
+
+@pytest.mark.parametrize("closed", [True, False])  # ray crossings on a closed mesh, the winding number otherwise
+def test_excess_fraction_is_nil_for_the_brick_and_the_missing_corner_for_one_hull_over_the_ell(object_set, closed):
+    from clon.robot.sim.object_mesh import excess_fraction
+
+    v, f = _ply(object_set / "models" / "obj_000001.ply")
+    assert excess_fraction([v], v, f, closed) == 0.0
+    v, f = _ply(object_set / "models" / "obj_000002.ply")
+    # the L's hull: the 70 x 70 mm square less the 48 x 48 mm half-square beyond its inner corner
+    hull, ell = 70 * 70 - 48 * 48 / 2, 2 * 70 * 22 - 22 * 22
+    assert excess_fraction([v], v, f, closed) == pytest.approx((hull - ell) / hull, abs=0.05)
+
+
+def test_the_mugs_pieces_leave_its_inside_free_and_the_ducks_pieces_are_v_hacds_own(tmp_path):
+    pytest.importorskip("pybullet", reason="V-HACD and the sample meshes ship in the pybullet wheel")
+    from clon.onboarding.sample_set import write_pybullet_sample
+    from clon.robot.sim.object_mesh import convex_parts, inside_mesh, inside_pieces, load_mesh_body
+
+    models = write_pybullet_sample(tmp_path / "models", ["duck", "mug"])
+    mug = load_mesh_body("mug", models / "obj_000002.ply", 0.001)
+    top = mug.vertices[mug.vertices[:, 2] > mug.vertices[:, 2].max() - 0.003]
+    axis = (top[:, :2].min(0) + top[:, :2].max(0)) / 2  # the rim's centre (the handle is beside it)
+    ring = lambda r: np.array([[axis[0] + r * np.cos(t), axis[1] + r * np.sin(t), 0.0]  # noqa: E731
+                               for t in np.linspace(0, 2 * np.pi, 72, endpoint=False)])
+    assert not inside_mesh(ring(0.028), mug.vertices, mug.faces, closed=False).any()  # the rendered inside
+    assert not inside_pieces(ring(0.028), mug.parts).any()  # ... is free in the collision body too
+    assert inside_pieces(ring(0.028), convex_parts(mug.vertices, mug.faces)).any()  # V-HACD's coarse pieces fill it
+    assert inside_pieces(ring(0.037), mug.parts).all()  # the wall itself is solid
+    duck = load_mesh_body("duck", models / "obj_000001.ply", 0.001, "+y")
+    coarse = convex_parts(duck.vertices, duck.faces)
+    assert len(duck.parts) == len(coarse) and all(np.array_equal(a, b) for a, b in zip(duck.parts, coarse))
