@@ -226,6 +226,10 @@ def test_bf16_failing_on_one_graph_is_gated_again_with_that_graph_in_fp32(tiny_e
     path = write_bench_bundle(tmp_path / "b.clon", tiny_export.graphs, tiny_export.tokenizer, 2,
                               {"sam3": sam3.info, "dinov3": dino.info}, preprocessing_metadata(sam3, dino), "fp32")
     bundle = read_bundle(path)
+    monkeypatch.setattr(ec, "cpu_flags", lambda cpuinfo=None: AMX)
+    real = ec.candidates
+    monkeypatch.setattr(ec, "candidates", lambda *a: ([c for c in real(*a)[0] if c["name"] != "openvino-fp32"],
+                                                      real(*a)[1]))  # not needed here: a shorter gate
     logs = []
     options, choice = ec.auto_session_options(bundle, 2, log=logs.append)
     bf16 = choice["tried"]["openvino-bf16"]
