@@ -382,7 +382,7 @@ def _sim_bus(args) -> int:
             sm.set("Min_Position_Limit", c.range_min)
             sm.set("Max_Position_Limit", c.range_max)
         if args.calibration_out:
-            print(f"nominal calibration: {cal.save(args.calibration_out)}")
+            print(f"nominal calibration: {cal.save(args.calibration_out)}", flush=True)
     port = sim.start()
     for ident, kind, after in faults:
         sim.inject(ident, kind, after)

@@ -8,10 +8,11 @@ open its port, as a real arm's does); every other step is a separate `python -m 
 from __future__ import annotations
 
 import json
-import select
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -52,16 +53,21 @@ class SimArm:
         self.port = self._wait_for_port()
 
     def _wait_for_port(self) -> str:
+        """The port from the sim-bus's output, read by a thread (select() on a buffered pipe misses a line that
+        arrived in the same chunk as the one before it: the port line after "nominal calibration: ...")."""
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(ln) for ln in self.proc.stdout], daemon=True).start()
         deadline, seen = time.monotonic() + TIMEOUT_S, []
         while time.monotonic() < deadline:
-            ready, _, _ = select.select([self.proc.stdout], [], [], 0.5)
-            if ready:
-                line = self.proc.stdout.readline()
-                seen.append(line)
-                if " on: " in line:
-                    return line.rsplit(" on: ", 1)[1].strip()
-            if self.proc.poll() is not None:
-                break
+            try:
+                line = lines.get(timeout=0.5)
+            except queue.Empty:
+                if self.proc.poll() is not None and lines.empty():
+                    break
+                continue
+            seen.append(line)
+            if " on: " in line:
+                return line.rsplit(" on: ", 1)[1].strip()
         self.stop()
         raise AssertionError(f"sim-bus printed no port: {''.join(seen)!r}")
 
