@@ -304,6 +304,14 @@ def find_opening(points: np.ndarray, top_percentile: float = 90.0) -> Opening | 
     return Opening((float(c[0]), float(c[1])), outer, max(outer - inner, 0.002), top)
 
 
+def beyond_rim(opening: Opening, points: np.ndarray | None) -> np.ndarray:
+    """The table xy (m, relative to the rim's centre) of the points standing out beyond the rim: a handle."""
+    if points is None:
+        return np.zeros((0, 2))
+    q = np.asarray(points, float).reshape(-1, 3)[:, :2] - np.asarray(opening.centre, float)
+    return q[np.linalg.norm(q, axis=1) > opening.outer_m + RIM_BAND_M]
+
+
 def rim_pinch(opening: Opening, axis_xy, points: np.ndarray | None = None,
               reach_in_m: float = 0.0) -> tuple[tuple[float, float], float, float]:
     """(rim point table m, closing yaw deg, pads' height m) of a pinch across the wall, at the wall's middle where
@@ -324,12 +332,10 @@ def rim_pinch(opening: Opening, axis_xy, points: np.ndarray | None = None,
         a = math.atan2(d[1], d[0]) + side * beta
         return c - mid * np.array([math.cos(a), math.sin(a)])
 
+    out = beyond_rim(opening, points)
+
     def beyond(side: float) -> int:
-        if points is None:
-            return 0
-        q = np.asarray(points, float).reshape(-1, 3)[:, :2] - c
-        out = np.linalg.norm(q, axis=1) > opening.outer_m + RIM_BAND_M
-        return int(np.sum(out & (q @ (rim_point(side) - c) > 0.0)))
+        return int(np.sum(out @ (rim_point(side) - c) > 0.0))
 
     p = rim_point(min((1.0, -1.0), key=beyond))
     yaw = wrap_half_turn(math.degrees(math.atan2(c[1] - p[1], c[0] - p[0])))
@@ -416,10 +422,7 @@ def container_centre(opening: Opening, points: np.ndarray | None) -> tuple[float
     half the handle's reach beyond the rim (the 99.5th percentile of the points beyond it, along their mean
     direction); the rim's centre when nothing stands out of it."""
     c = np.asarray(opening.centre, float)
-    if points is None:
-        return float(c[0]), float(c[1])
-    q = np.asarray(points, float).reshape(-1, 3)[:, :2] - c
-    out = q[np.linalg.norm(q, axis=1) > opening.outer_m + RIM_BAND_M]
+    out = beyond_rim(opening, points)
     if len(out) < 5:
         return float(c[0]), float(c[1])
     d = out.mean(axis=0) / max(float(np.linalg.norm(out.mean(axis=0))), 1e-12)

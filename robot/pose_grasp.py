@@ -93,13 +93,18 @@ def footprint_cells(points_xy: np.ndarray, cell_m: float = FOOTPRINT_CELL_M) -> 
     return np.unique(np.floor(np.asarray(points_xy, float) / cell_m), axis=0) * cell_m + cell_m / 2.0
 
 
+def top_view_cell(points_xy: np.ndarray, lo: float, hi: float) -> float:
+    """A grid cell side (in ``points_xy``'s unit, within [lo, hi]) that holds ~``TOP_VIEW_POINTS_PER_CELL`` points."""
+    area = float(np.prod(np.ptp(points_xy, axis=0)))
+    return float(np.clip(math.sqrt(area * TOP_VIEW_POINTS_PER_CELL / len(points_xy)), lo, hi))
+
+
 def top_view_heights(points: np.ndarray, cell_m: float | None = None) -> np.ndarray:
     """The highest point (m) in each occupied cell of a top-view grid: the height map a camera straight above
     sees. ``cell_m`` None: sized so a cell holds ~``TOP_VIEW_POINTS_PER_CELL`` points (see that constant)."""
     p = np.asarray(points, float).reshape(-1, 3)
     if cell_m is None:
-        area = float(np.prod(np.ptp(p[:, :2], axis=0)))
-        cell_m = float(np.clip(math.sqrt(area * TOP_VIEW_POINTS_PER_CELL / len(p)), *TOP_VIEW_CELL_M))
+        cell_m = top_view_cell(p[:, :2], *TOP_VIEW_CELL_M)
     _, inv = np.unique(np.floor(p[:, :2] / cell_m), axis=0, return_inverse=True)
     top = np.full(int(inv.max()) + 1, -np.inf)
     np.maximum.at(top, inv.ravel(), p[:, 2])
@@ -119,9 +124,7 @@ def visible_from_camera(R, t_mm, points_mm: np.ndarray, cell_mm: float | None = 
     zm = float(np.median(z))
     ray = x[idx, :2] / z[:, None] * zm  # mm at the median depth
     if cell_mm is None:
-        area = float(np.prod(np.ptp(ray, axis=0)))
-        lo, hi = (1000.0 * c for c in TOP_VIEW_CELL_M)
-        cell_mm = float(np.clip(math.sqrt(area * TOP_VIEW_POINTS_PER_CELL / len(idx)), lo, hi))
+        cell_mm = top_view_cell(ray, *(1000.0 * c for c in TOP_VIEW_CELL_M))
     _, inv = np.unique(np.floor(ray / cell_mm), axis=0, return_inverse=True)
     inv = inv.ravel()
     order = np.lexsort((z, inv))  # by cell, nearest first
