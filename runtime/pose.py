@@ -386,11 +386,14 @@ def visible_offset(R_template: np.ndarray, model_points: np.ndarray, diameter: f
 
 def coarse_hypotheses(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.ndarray, template_sims: np.ndarray,
                       model_points: np.ndarray, diameter: float, K: np.ndarray, depth_mm: np.ndarray | None = None,
-                      top_k: int = TOP_K_TEMPLATES) -> list[tuple[float, np.ndarray, np.ndarray, str]]:
+                      top_k: int = TOP_K_TEMPLATES, scene: np.ndarray | None = None
+                      ) -> list[tuple[float, np.ndarray, np.ndarray, str]]:
     """Scored coarse poses [(score, R, t, source)], best first: each of the top-k templates (by
     ``template_sims`` [V], the detection's class-token cosine to its object's templates) at every in-plane
-    spin, turned onto the detection's ray (R = R_ray S R_template)."""
-    scene = mask_depth_points(mask, depth_mm, K, diameter, box_xyxy) if depth_mm is not None else np.zeros((0, 3))
+    spin, turned onto the detection's ray (R = R_ray S R_template). ``scene``: the mask's depth points
+    (``mask_depth_points``) where the caller has them already."""
+    if scene is None:
+        scene = mask_depth_points(mask, depth_mm, K, diameter, box_xyxy) if depth_mm is not None else np.zeros((0, 3))
     use_depth = len(scene) >= MIN_DEPTH_POINTS
     views = np.argsort(-np.asarray(template_sims), kind="stable")[: max(1, int(top_k))]
     x0, y0, x1, y1 = (float(v) for v in box_xyxy)
@@ -756,7 +759,9 @@ def estimate_pose(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.ndarray
     silhouette IoU x the share of the mask's depth it explains, the pose's score). None for an empty mask."""
     if not np.any(mask):
         return None
-    hyps = [h for h in coarse_hypotheses(mask, box_xyxy, template_R, template_sims, model_points, diameter, K, depth_mm, top_k)
+    scene = mask_depth_points(mask, depth_mm, K, diameter, box_xyxy) if depth_mm is not None else np.zeros((0, 3))
+    hyps = [h for h in coarse_hypotheses(mask, box_xyxy, template_R, template_sims, model_points, diameter, K, depth_mm,
+                                         top_k, scene)
             if np.all(np.isfinite(h[1])) and np.all(np.isfinite(h[2])) and h[2][2] > 0]
     if not hyps:
         return None
@@ -767,7 +772,7 @@ def estimate_pose(mask: np.ndarray, box_xyxy: np.ndarray, template_R: np.ndarray
     cells, origin, cell = mask_grid(mask, box_xyxy, silhouette_cell_px(sub, diameter, float(np.linalg.norm(t)), K))
     icp_pts = np.ascontiguousarray(model_points[:: max(1, len(model_points) // ICP_POINTS)], np.float64)
     crop = DepthCrop.of(mask, depth_mm, K)
-    scene = scene_sample(mask_depth_points(mask, depth_mm, K, diameter, box_xyxy))
+    scene = scene_sample(scene)
     dense, radius = explain_model(model_points, diameter)
 
     def rank(R1, t1, fit):  # depth fit alone favours a pose that turns its badly fitting part away: the
